@@ -1,0 +1,62 @@
+"""One entry point for scenario files: TFRecords of Scenario protos or GPUDrive/Nocturne
+JSON, single files or directories."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterator
+
+from mps_opt.data.types import Scenario
+from mps_opt.errors import InputError
+
+BUNDLED_SCENARIO = Path(__file__).resolve().parents[1] / "assets" / "637f20cafde22ff8.tfrecord"
+
+_TFRECORD_SUFFIXES = (".tfrecord", ".tfrecords")
+
+
+def _is_json(path: Path) -> bool:
+    return path.suffix.lower() == ".json"
+
+
+def _is_tfrecord(path: Path) -> bool:
+    name = path.name.lower()
+    return name.endswith(_TFRECORD_SUFFIXES) or ".tfrecord-" in name or "tfrecord" in path.suffix
+
+
+def scenario_files(paths) -> list[Path]:
+    """Expand files and directories into the scenario files they hold (sorted)."""
+    out: list[Path] = []
+    for p in [Path(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]:
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and (_is_json(q) or _is_tfrecord(q)))
+            if not found:
+                raise InputError(p, "directory holds no .tfrecord or .json scenario files")
+            out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise InputError(p, "no such file")
+    return out
+
+
+def iter_scenarios(path: str | os.PathLike) -> Iterator[Scenario]:
+    """Yield every scenario of one file (a TFRecord may hold many; a JSON holds one)."""
+    path = Path(path)
+    if _is_json(path):
+        from mps_opt.data.gpudrive_json import load_json_scenario
+
+        yield load_json_scenario(path)
+    else:
+        from mps_opt.data.womd import iter_tfrecord_scenarios
+
+        yield from iter_tfrecord_scenarios(path)
+
+
+def load_scenario(path: str | os.PathLike | None = None, index: int = 0) -> Scenario:
+    """Load one scenario (the ``index``-th record of a TFRecord); the bundled one if None."""
+    path = BUNDLED_SCENARIO if path is None else Path(path)
+    for k, scenario in enumerate(iter_scenarios(path)):
+        if k == index:
+            return scenario
+    raise InputError(path, f"has no scenario at record {index}")
