@@ -1,0 +1,5 @@
+import sys
+
+from mps_opt.cli import main
+
+sys.exit(main())
