@@ -52,8 +52,15 @@ def list_jobs(paths: Iterable[str | os.PathLike]) -> list[Job]:
         if _is_json(f):
             jobs.append(Job(str(f), 0))
         else:
-            n = sum(1 for _ in iter_records(f))
-            jobs.extend(Job(str(f), i) for i in range(n))
+            # A corrupt record becomes a job that fails with the reader's error; the
+            # records before it and the other files still run.
+            n, broken = 0, False
+            try:
+                for _ in iter_records(f):
+                    n += 1
+            except MpsOptError:
+                broken = True
+            jobs.extend(Job(str(f), i) for i in range(n + broken))
     return jobs
 
 
@@ -61,14 +68,15 @@ def rollouts_path(out_dir: Path, scenario_id: str) -> Path:
     return out_dir / f"{scenario_id}.rollouts.binproto"
 
 
-def existing_output_ok(out_dir: Path, scenario) -> bool:
+def existing_output_ok(out_dir: Path, scenario, config: RunConfig) -> bool:
     from mps_opt.rollouts import read_rollouts, validate_rollouts
 
     path = rollouts_path(out_dir, scenario.scenario_id)
     if not path.exists():
         return False
     try:
-        validate_rollouts(read_rollouts(path), scenario)
+        validate_rollouts(read_rollouts(path), scenario, num_rollouts=config.sim.rollouts,
+                          num_steps=config.sim.steps)
     except MpsOptError:
         return False
     return (out_dir / f"{scenario.scenario_id}.stats.json").exists()
@@ -85,10 +93,10 @@ def run_job(job: Job, config_dict: dict, out_dir: str, resume: bool = True) -> d
     try:
         scenario = load_scenario(job.path, job.index)
         record["scenario_id"] = scenario.scenario_id
-        if resume and existing_output_ok(out, scenario):
+        config = RunConfig.model_validate(config_dict)
+        if resume and existing_output_ok(out, scenario, config):
             stats = json.loads((out / f"{scenario.scenario_id}.stats.json").read_text())
             return {**record, "status": "skipped", "stats": stats}
-        config = RunConfig.model_validate(config_dict)
         if job.group is not None:
             rollouts, stats = Simulator(config).run(scenario, groups=[job.group])
             _write_part(out, scenario.scenario_id, job.group, rollouts, stats.to_dict())
