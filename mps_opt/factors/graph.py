@@ -1,0 +1,287 @@
+"""The MPS factor graph of one call: candidates prepared in a scene frame, and scored.
+
+:func:`prepare` turns a (SceneHistory, ProposalSet) pair into arrays in the *scene
+frame* (world minus a per-scenario origin, so float32 keeps ~1e-5 m), replaces what
+cannot be used by a fallback and counts it:
+
+- an agent whose current state is not finite (all-invalid history) is *absent*: it is
+  held at its last finite logged position with zero velocity (or the origin) and takes
+  no part in any factor;
+- a candidate agent whose anchors or goal are not finite, or whose proposal is marked
+  invalid, gets constant-velocity anchors from its current state (a fallback).
+
+:class:`Scorer` evaluates every factor per candidate: ``energies(states, batch)`` ->
+factor -> [K, J] (weighted, summed over agents and steps), plus the per-agent [K, J, N].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mps_opt.factors.fields import FieldParams, headings_from_velocity
+from mps_opt.factors.road_edges import RoadEdgeIndex, road_edge_points
+from mps_opt.factors.scoring import collision_energy, obstacle_energy
+from mps_opt.factors.smooth import constant_velocity, smoothing_energies
+from mps_opt.problems import SmoothingWeights
+
+FACTOR_TYPES = ("motion", "goal", "linear_motion", "velocity_change", "obstacle", "collision")
+
+
+@dataclass(frozen=True)
+class FactorWeights:
+    motion: float = 1.0
+    goal: float = 1.0
+    linear_motion: float = 1.0
+    velocity_change: float = 2.0
+    obstacle: float = 1.0
+    collision: float = 1.0
+    dt: float = 0.1
+
+    @property
+    def smoothing(self) -> SmoothingWeights:
+        return SmoothingWeights(self.motion, self.goal, self.linear_motion,
+                                self.velocity_change, self.dt)
+
+    @classmethod
+    def from_config(cls, weights, dt: float) -> "FactorWeights":
+        return cls(weights.motion, weights.goal, weights.linear_motion,
+                   weights.velocity_change, weights.obstacle, weights.collision, dt)
+
+
+@dataclass(frozen=True)
+class EdgeSettings:
+    spacing: float = 0.5
+    neighbors: int = 8
+    cell: float = 1.0
+
+    @classmethod
+    def from_config(cls, f) -> "EdgeSettings":
+        return cls(f.road_edge_spacing, f.obstacle_neighbors, f.grid_cell)
+
+
+def field_params(f) -> FieldParams:
+    """FieldParams from a FieldConfig."""
+    return FieldParams(f.length_scale, f.width_scale, f.cutoff, f.min_speed)
+
+
+@dataclass(frozen=True)
+class CandidateBatch:
+    """One MPS call in the scene frame. K rollouts, J candidates, N agents, F steps.
+
+    origin: [2] scene-frame origin (world = frame + origin).
+    current: [K, N, 4] s^0 (frame, float64). heading0: [K, N].
+    present: [K, N] agent takes part (finite current state).
+    anchors: [K, J, N, F, 2] float32 frame; goals: [K, J, N, 2] float32.
+    usable: [K, J, N] the proposal was used as given (False: fallback or absent).
+    length, width: [N] (m). dt: step (s).
+    """
+
+    origin: np.ndarray
+    current: np.ndarray
+    heading0: np.ndarray
+    present: np.ndarray
+    anchors: np.ndarray
+    goals: np.ndarray
+    usable: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    dt: float
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        K, J, N, F, _ = self.anchors.shape
+        return K, J, N, F
+
+    @property
+    def fallbacks(self) -> int:
+        """Candidate agents (present) whose proposal was replaced."""
+        return int((~self.usable & self.present[:, None, :]).sum())
+
+    def finite_difference_states(self) -> np.ndarray:
+        """[K, J, N, F, 4] the anchors as states, velocities by finite differences from
+        the current position (float32 frame)."""
+        a = self.anchors
+        prev = np.concatenate([self.current[:, None, :, None, :2].astype(a.dtype)
+                               .repeat(a.shape[1], 1), a[..., :-1, :]], -2)
+        return np.concatenate([a, (a - prev) * np.float32(1.0 / self.dt)], -1)
+
+
+def scene_origin(scenario) -> np.ndarray:
+    """[2] a fixed point of the scenario (the SDC at the current step, else 0)."""
+    tr = scenario.tracks
+    now = scenario.current_time_index
+    i = scenario.sdc_index
+    if 0 <= i < tr.num_tracks and tr.valid[i, now]:
+        p = np.array([tr.x[i, now], tr.y[i, now]])
+        if np.isfinite(p).all():
+            return p
+    return np.zeros(2)
+
+
+def prepare(history, proposals, dt: float | None = None) -> CandidateBatch:
+    """CandidateBatch from a SceneHistory and a ProposalSet (never raises on bad values)."""
+    dt = float(history.dt if dt is None else dt)
+    origin = scene_origin(history.scenario)
+    K, N = history.num_rollouts, history.num_agents
+    J, F = proposals.num_samples, proposals.horizon
+    cur = np.array(history.current_state, dtype=np.float64).reshape(K, N, 4)
+    present = np.isfinite(cur).all(-1)
+    if not present.all():  # hold absent agents at their last finite position, v = 0
+        xy = np.asarray(history.xy, dtype=np.float64)
+        ok = np.isfinite(xy).all(-1) & np.asarray(history.valid, bool)
+        last = np.where(ok.any(-1), xy.shape[2] - 1 - np.argmax(ok[..., ::-1], -1), -1)
+        held = np.take_along_axis(xy, np.maximum(last, 0)[..., None, None], 2)[:, :, 0]
+        held = np.where((last >= 0)[..., None], held, origin)
+        cur = np.where(present[..., None], cur, np.concatenate([held, np.zeros_like(held)], -1))
+    cur[..., :2] -= origin
+    h0 = np.asarray(history.current_heading, dtype=np.float64).reshape(K, N)
+    h0 = np.where(np.isfinite(h0), h0, 0.0)
+    anchors = np.asarray(proposals.anchors).reshape(K, J, N, F, 2)
+    goals = np.asarray(proposals.goals).reshape(K, J, N, 2)
+    a = np.empty((K, J, N, F, 2), np.float32)
+    np.subtract(anchors, origin, out=a, casting="same_kind")
+    g = (goals - origin).astype(np.float32)
+    usable = np.asarray(proposals.valid, bool) & present[:, None, :]
+    usable &= np.isfinite(a.sum((-2, -1))) & np.isfinite(g.sum(-1))
+    bad = ~usable
+    if bad.any():
+        kk, jj, nn = np.nonzero(bad)
+        cv = constant_velocity(cur[kk, nn], F, dt).astype(np.float32)
+        a[kk, jj, nn] = cv[..., :2]
+        g[kk, jj, nn] = cv[:, -1, :2]
+    length = np.asarray(history.length, dtype=np.float64)
+    width = np.asarray(history.width, dtype=np.float64)
+    length = np.where(np.isfinite(length) & (length > 0), length, 1.0)
+    width = np.where(np.isfinite(width) & (width > 0), width, 1.0)
+    return CandidateBatch(origin, cur, h0, present, a, g, usable, length, width, dt)
+
+
+_EDGE_CACHE: dict = {}
+
+
+def edge_index(scenario, origin: np.ndarray, settings: EdgeSettings,
+               radius: float) -> RoadEdgeIndex:
+    """The RoadEdgeIndex of a scenario in the frame at ``origin`` (cached: built once per
+    scenario and settings)."""
+    key = (scenario.scenario_id, scenario.source, id(scenario.road_map), tuple(origin),
+           settings, round(radius, 1))
+    idx = _EDGE_CACHE.get(key)
+    if idx is None:
+        pts = road_edge_points(scenario.road_map, settings.spacing) - origin
+        idx = RoadEdgeIndex.build(pts, settings.cell, settings.neighbors, radius)
+        if len(_EDGE_CACHE) > 16:
+            _EDGE_CACHE.clear()
+        _EDGE_CACHE[key] = idx
+    return idx
+
+
+@dataclass
+class Scorer:
+    """Evaluates every factor of candidates of one scenario (see module docstring)."""
+
+    weights: FactorWeights = FactorWeights()
+    fields: FieldParams = FieldParams()
+    edges: EdgeSettings = EdgeSettings()
+    threads: int = 2
+    seconds: dict = field(default_factory=dict)
+
+    def headings(self, states: np.ndarray, batch: CandidateBatch) -> np.ndarray:
+        """[K, J, N, F] headings from the velocity direction, held when slow."""
+        K, J, N, F = batch.shape
+        h0 = np.broadcast_to(batch.heading0[:, None], (K, J, N))
+        return headings_from_velocity(states[..., 2:], h0, self.fields.min_speed
+                                      ).astype(np.float32)
+
+    def _smooth(self, states, batch, ks: slice) -> dict:
+        cur = np.broadcast_to(batch.current[ks, None].astype(np.float32),
+                              states[ks].shape[:3] + (4,))
+        e = smoothing_energies(states[ks], batch.anchors[ks], batch.goals[ks], cur,
+                               self.weights.smoothing)
+        pres = batch.present[ks, None, :]
+        return {k: np.where(pres, v, 0.0) for k, v in e.items()}
+
+    def energies(self, states: np.ndarray, batch: CandidateBatch, scenario,
+                 smooth: bool = True, score: bool = True) -> tuple[dict, dict]:
+        """(factor -> [K, J] weighted totals, factor -> [K, J, N] per agent).
+
+        states: [K, J, N, F, 4] in the batch's frame. smooth / score: compute the smooth
+        factors / f_O and f_C (a skipped factor reports zeros). f_O and f_C run in
+        ``threads`` threads beside the smooth factors (numpy releases the GIL).
+        """
+        import time
+        from concurrent.futures import ThreadPoolExecutor
+
+        K, J, N, F = batch.shape
+        per_agent: dict[str, np.ndarray] = {}
+        w = self.weights
+        t0 = time.perf_counter()
+        futures = {}
+        pool = ThreadPoolExecutor(max(1, self.threads)) if self.threads > 1 else None
+        if score and N:
+            # headings and their cos / sin per rollout chunk (cache-sized temporaries)
+            h = np.empty((K, J, N, F), np.float32)
+            step = max(1, (1 << 20) // max(1, J * N * F))
+            for k0 in range(0, K, step):
+                h[k0:k0 + step] = self.headings(states[k0:k0 + step], _rows(batch, k0, step))
+            cs = (np.cos(h), np.sin(h))
+            xy = states[..., :2]
+            radius = self.fields.cutoff * max(self.fields.length_scale, self.fields.width_scale) \
+                * 0.5 * float(max(batch.length.max(), batch.width.max())) + 1.0
+            index = edge_index(scenario, batch.origin, self.edges, radius)
+            t1 = time.perf_counter()
+            jobs = {
+                "obstacle": lambda: w.obstacle * obstacle_energy(
+                    xy, h, batch.length, batch.width, index, self.fields, batch.present, cs),
+                "collision": lambda: w.collision * collision_energy(
+                    xy, h, batch.length, batch.width, self.fields, batch.present, cs),
+            }
+            for name, job in jobs.items():
+                futures[name] = pool.submit(_timed, job) if pool else _done(_timed(job))
+        else:
+            t1 = time.perf_counter()
+        if smooth:
+            step = max(1, (1 << 19) // max(1, J * N * F))
+            parts = [self._smooth(states, batch, slice(k0, k0 + step))
+                     for k0 in range(0, K, step)]
+            for k in parts[0] if parts else ():
+                per_agent[k] = np.concatenate([p[k] for p in parts])
+        t2 = time.perf_counter()
+        secs = {"headings": t1 - t0, "smooth_energy": t2 - t1}
+        for name, fut in futures.items():
+            per_agent[name], secs[name] = fut.result()
+        if pool:
+            pool.shutdown()
+        secs["total"] = time.perf_counter() - t0
+        self.seconds = secs
+        zeros = np.zeros((K, J, N))
+        per_agent = {k: per_agent.get(k, zeros) for k in FACTOR_TYPES}
+        totals = {k: v.sum(-1).astype(np.float64) for k, v in per_agent.items()}
+        return totals, per_agent
+
+
+def _timed(job):
+    import time
+
+    t0 = time.perf_counter()
+    out = job()
+    return out, time.perf_counter() - t0
+
+
+class _done:
+    """A finished future (the single-threaded path)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+def _rows(batch: CandidateBatch, k0: int, n: int):
+    """The rollouts k0..k0+n of a batch (only what ``Scorer.headings`` reads)."""
+    import dataclasses
+
+    return dataclasses.replace(batch, heading0=batch.heading0[k0:k0 + n],
+                               anchors=batch.anchors[k0:k0 + n])

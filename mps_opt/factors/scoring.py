@@ -1,0 +1,189 @@
+"""Energies of f_O (road edges) and f_C (pairwise collision), batched over (K, J, N, F).
+
+Definitions (fields and box points as in :mod:`mps_opt.factors.fields`):
+
+- f_O, per agent i and step t: ``v = max_{q in nearby road-edge points} G_i(q)``;
+  energy ``w_O * v^2`` summed over agents and steps.
+- f_C, per ordered pair (i, m), i != m, and step t: ``v = max over the 9 box points q of
+  agent m of G_i(q)``; energy ``w_C * v^2`` summed over ordered pairs (both directions)
+  and steps. Agents not present (``present`` False) take no part.
+
+Since G = exp(-m^2/2), ``v^2 = exp(-min m^2)`` when ``min m^2 < cutoff^2``, else 0: only
+the smallest Mahalanobis radius is needed. For the 9 box points ``c + a e1 + b e2``
+(a, b in {-1, 0, 1}; c the center of m, e1, e2 its half-extent vectors, all whitened
+in i's frame) the minimum over a has the closed form ``min(0, |e1|^2 - 2 |c.e1 + b e1.e2|)``
+added to ``|c|^2 + b^2 |e2|^2 + 2 b c.e2``, so three candidates in b remain.
+
+Pruning is exact: a pair whose centers are farther apart than ``reach_i + half-diagonal_m``
+has every box point of m beyond agent i's cutoff, so it is skipped before any field is
+evaluated; first per (rollout, agent, step) with the bounding box of the J candidates,
+then per candidate. Work is done in cache-sized chunks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mps_opt.factors.fields import FieldParams
+from mps_opt.factors.road_edges import RoadEdgeIndex
+
+_CHUNK = 1 << 14  # states per obstacle chunk
+_PAIR_CHUNK = 1 << 15  # (pair, candidate) rows per collision chunk
+
+
+def obstacle_energy(xy: np.ndarray, heading: np.ndarray, length, width,
+                    index: RoadEdgeIndex, params: FieldParams,
+                    present: np.ndarray | None = None, cos_sin=None) -> np.ndarray:
+    """[K, J, N] sum over steps of max-field^2 of road-edge points (unweighted).
+
+    xy [K, J, N, F, 2] (m, the frame of ``index``), heading [K, J, N, F] (rad),
+    length, width [N] (m), present [K, N] (None: all); cos_sin: optional precomputed
+    (cos, sin) of heading.
+    """
+    K, J, N, F = heading.shape
+    sl, sw = params.sigmas(length, width)
+    c2 = np.float32(params.cutoff ** 2)
+    if len(index.points) == 0 or K * J * N * F == 0:
+        return np.zeros((K, J, N))
+    C, S = cos_sin if cos_sin is not None else (np.cos(heading), np.sin(heading))
+    xyf = xy.reshape(-1, 2)
+    Cf, Sf = C.reshape(-1), S.reshape(-1)
+    isl = np.repeat((1.0 / sl).astype(np.float32), F)  # per (agent, step)
+    isw = np.repeat((1.0 / sw).astype(np.float32), F)
+    reach = np.repeat(params.reach(length, width).astype(np.float32), F)
+    NF = N * F
+    out = np.zeros(K * J * N * F, np.float32)
+    M = xyf.shape[0]
+    for start in range(0, M, _CHUNK):
+        p = xyf[start:start + _CHUNK].astype(np.float32, copy=False)
+        cells = index.cells(p)
+        r = np.arange(start, start + len(p)) % NF
+        # states whose cell has no point within the agent's reach contribute 0: skip them
+        live = np.nonzero(index.lower_bound_distance(cells) < reach[r])[0]
+        if len(live) == 0:
+            continue
+        p, r, g = p[live], r[live], start + live
+        pts = index.table_xy[np.maximum(cells[live], 0)]  # [m, k, 2]
+        c, sn = Cf[g], Sf[g]
+        il, iw = isl[r], isw[r]
+        # whitened coordinates: a = (q - p) . u / sigma_l, b = (q - p) . v / sigma_w
+        cu, su = c * il, sn * il
+        cv, sv = c * iw, sn * iw
+        oa = p[:, 0] * cu + p[:, 1] * su
+        ob = p[:, 1] * cv - p[:, 0] * sv
+        qx, qy = pts[..., 0], pts[..., 1]
+        a = qx * cu[:, None]
+        a += qy * su[:, None]
+        a -= oa[:, None]
+        b = qy * cv[:, None]
+        b -= qx * sv[:, None]
+        b -= ob[:, None]
+        np.multiply(a, a, out=a)
+        np.multiply(b, b, out=b)
+        a += b
+        m2 = a.min(1)
+        out[g] = np.where(m2 < c2, np.exp(-m2), np.float32(0.0))
+    e = out.reshape(K, J, N, F).sum(-1, dtype=np.float64)
+    if present is not None:
+        e = e * present[:, None, :]
+    return e
+
+
+def box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
+    """[T] smallest m^2 over the 9 box points of agent m in the field of agent i.
+
+    dx, dy: center_m - center_i; (ci, si), (cm, sm): cos / sin of the headings;
+    isl_i, isw_i: inverse sigmas of i; hl_m, hw_m: half length / width of m. All [T].
+    """
+    cx = (dx * ci + dy * si) * isl_i
+    cy = (dy * ci - dx * si) * isw_i
+    cd = cm * ci + sm * si  # cos(h_m - h_i)
+    sd = sm * ci - cm * si  # sin(h_m - h_i)
+    e1x, e1y = hl_m * cd * isl_i, hl_m * sd * isw_i
+    e2x, e2y = -hw_m * sd * isl_i, hw_m * cd * isw_i
+    cc = cx * cx + cy * cy
+    E1 = e1x * e1x + e1y * e1y
+    E2 = e2x * e2x + e2y * e2y
+    p = cx * e1x + cy * e1y
+    q = cx * e2x + cy * e2y
+    r = e1x * e2x + e1y * e2y
+    zero = np.zeros((), cc.dtype)
+    best = cc + np.minimum(zero, E1 - 2 * np.abs(p))  # b = 0
+    base = cc + E2
+    best = np.minimum(best, base + 2 * q + np.minimum(zero, E1 - 2 * np.abs(p + r)))  # b = 1
+    best = np.minimum(best, base - 2 * q + np.minimum(zero, E1 - 2 * np.abs(p - r)))  # b = -1
+    return best
+
+
+def collision_energy(xy: np.ndarray, heading: np.ndarray, length, width,
+                     params: FieldParams, present: np.ndarray | None = None,
+                     cos_sin=None) -> np.ndarray:
+    """[K, J, N] per agent i: sum over steps and other agents m of max-field^2 of m's
+    box points in i's field (unweighted). Shapes as :func:`obstacle_energy`."""
+    K, J, N, F = heading.shape
+    out = np.zeros(K * J * N, np.float64)
+    if N < 2 or K * J * F == 0:
+        return out.reshape(K, J, N)
+    length = np.asarray(length, dtype=np.float64)
+    width = np.asarray(width, dtype=np.float64)
+    sl, sw = params.sigmas(length, width)
+    reach = params.reach(length, width)
+    half_diag = 0.5 * np.hypot(length, width)
+    # an unordered pair matters if either direction can reach the other's box
+    thr = np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
+    c2 = np.float32(params.cutoff ** 2)
+    # stage 1: per (k, pair, t) bounding boxes of the J candidates -> candidate tuples,
+    # ordered (k, pair, t) so that later gathers walk memory along t
+    lo = xy.min(1)  # [K, N, F, 2]
+    hi = xy.max(1)
+    iu, ju = np.triu_indices(N, 1)
+    pres = np.ones((K, N), bool) if present is None else np.asarray(present, bool)
+    pair_ok = pres[:, iu] & pres[:, ju]  # [K, P]
+    thr_p = (thr[iu, ju] ** 2).astype(lo.dtype)[None, :, None]
+    near = np.zeros((K, len(iu), F), bool)
+    for k in range(K):  # per rollout: temporaries stay small
+        gap = np.maximum(lo[k, ju] - hi[k, iu], lo[k, iu] - hi[k, ju])
+        np.maximum(gap, 0, out=gap)
+        near[k] = np.einsum("ptc,ptc->pt", gap, gap) < thr_p[0]
+    near &= pair_ok[:, :, None]
+    kk, pp, tt = np.nonzero(near)
+    if len(kk) == 0:
+        return out.reshape(K, J, N)
+    ii, mm = iu[pp], ju[pp]
+    # positions as complex64 (x + iy): one gather fetches both coordinates
+    z = np.ascontiguousarray(xy, dtype=np.float32).view(np.complex64).reshape(-1)
+    hf = np.ascontiguousarray(heading, dtype=np.float32).reshape(-1)
+    joff = (np.arange(J) * (N * F))[None, :]
+    base_i = (kk * (J * N) + ii) * F + tt  # flat index of (k, j=0, i, t)
+    base_m = (kk * (J * N) + mm) * F + tt
+    thr2 = (thr[ii, mm] ** 2).astype(np.float32)
+    isl, isw = (1.0 / sl).astype(np.float32), (1.0 / sw).astype(np.float32)
+    hl, hw = (0.5 * length).astype(np.float32), (0.5 * width).astype(np.float32)
+    step = max(1, _PAIR_CHUNK // J)
+    idx_parts, w_parts = [], []
+    for s0 in range(0, len(kk), step):
+        s = slice(s0, s0 + step)
+        gi = base_i[s, None] + joff  # [T, J]
+        gm = base_m[s, None] + joff
+        d = z[gm] - z[gi]
+        keep = (d.real * d.real + d.imag * d.imag) < thr2[s, None]
+        sel = np.flatnonzero(keep)
+        if len(sel) == 0:
+            continue
+        t_ = sel // J
+        fi, fm = gi.ravel()[sel], gm.ravel()[sel]
+        d = d.ravel()[sel]
+        dx, dy = d.real, d.imag
+        hA, hB = hf[fi], hf[fm]
+        ci, si, cm, sm = np.cos(hA), np.sin(hA), np.cos(hB), np.sin(hB)
+        i_, m_ = ii[s][t_], mm[s][t_]
+        m2_im = box_min_m2(dx, dy, ci, si, cm, sm, isl[i_], isw[i_], hl[m_], hw[m_])
+        m2_mi = box_min_m2(-dx, -dy, cm, sm, ci, si, isl[m_], isw[m_], hl[i_], hw[i_])
+        # output index (k, j, agent) from the flat state index: (k * J + j) * N + n
+        idx_parts += [fi // F, fm // F]  # flat (k, j, n) of the state index
+        w_parts += [np.where(m2_im < c2, np.exp(-m2_im), 0.0),
+                    np.where(m2_mi < c2, np.exp(-m2_mi), 0.0)]
+    if idx_parts:
+        out += np.bincount(np.concatenate(idx_parts), weights=np.concatenate(w_parts),
+                           minlength=K * J * N)
+    return out.reshape(K, J, N)
