@@ -1,0 +1,91 @@
+"""Proposal models by name: the built-ins or a user class given as ``package.module:Class``.
+
+``build_proposal(name, **options)`` instantiates the model with ``options`` as keyword
+arguments. A plug-in is any class whose instances have a callable ``propose(history,
+horizon, num_samples, rng)`` returning a :class:`~mps_opt.proposals.base.ProposalSet`.
+Unknown names raise :class:`~mps_opt.errors.BackendUnavailable`; a bad plug-in path raises
+:class:`~mps_opt.errors.ConfigError` naming the path and what is missing.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Callable
+
+from mps_opt.errors import BackendUnavailable, ConfigError
+from mps_opt.proposals.base import ProposalModel
+
+
+def _constant_velocity(**options):
+    from mps_opt.proposals.constant_velocity import ConstantVelocityProposal
+
+    return ConstantVelocityProposal(**options)
+
+
+def _lane_graph(**options):
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+
+    return LaneGraphProposal(**options)
+
+
+def _learned(**options):
+    from mps_opt.proposals.learned import LearnedProposal
+
+    return LearnedProposal.from_checkpoint(**options)
+
+
+BUILTIN: dict[str, Callable[..., ProposalModel]] = {
+    "constant_velocity": _constant_velocity,
+    "lane_graph": _lane_graph,
+    "learned": _learned,
+}
+
+
+def available_proposals() -> tuple[str, ...]:
+    return tuple(BUILTIN)
+
+
+def load_plugin_class(path: str) -> type:
+    """The class named by ``package.module:ClassName`` (ConfigError naming what is missing)."""
+    module_name, sep, attr = path.partition(":")
+    if not sep or not module_name or not attr:
+        raise ConfigError(f"proposal plug-in {path!r}: expected 'package.module:ClassName'")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+        raise ConfigError(f"proposal plug-in {path!r}: module {module_name!r} not found "
+                          f"({e.name!r} is missing)") from e
+    obj = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ConfigError(f"proposal plug-in {path!r}: module {module_name!r} has no "
+                              f"attribute {attr!r}")
+        obj = getattr(obj, part)
+    if not callable(getattr(obj, "propose", None)):
+        raise ConfigError(f"proposal plug-in {path!r}: {attr!r} has no propose(history, "
+                          f"horizon, num_samples, rng) method")
+    return obj
+
+
+def build_proposal(name: str, **options) -> ProposalModel:
+    """A proposal model: a built-in name (see :func:`available_proposals`) or a plug-in
+    ``package.module:ClassName``, constructed with ``options``."""
+    if ":" in name:
+        cls = load_plugin_class(name)
+        try:
+            model = cls(**options)
+        except TypeError as e:
+            raise ConfigError(f"proposal plug-in {name!r}: bad options {sorted(options)}: {e}") from e
+        if not getattr(model, "name", None):
+            try:
+                model.name = name
+            except AttributeError:
+                pass
+        return model
+    if name not in BUILTIN:
+        raise BackendUnavailable(f"unknown proposal model {name!r}; available: "
+                                 f"{', '.join(BUILTIN)} or 'package.module:ClassName'")
+    try:
+        return BUILTIN[name](**options)
+    except TypeError as e:
+        raise ConfigError(f"proposal {name!r}: bad options {sorted(options)}: {e}") from e
