@@ -102,3 +102,159 @@ class SolveResult:
 
     def replace(self, **changes) -> "SolveResult":
         return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class QuadraticProgram:
+    """A convex QP ``minimize 0.5 x'Px + q'x  subject to  l <= Ax <= u``, batched.
+
+    The batch items share one sparsity pattern (so a backend sets up once and then only
+    updates vectors / matrix values per item).
+
+    P: scipy.sparse [n, n], symmetric; backends use its upper triangle. Stored as CSC.
+    A: scipy.sparse [m, n] (m may be 0). Stored as CSC with sorted indices.
+    q: [B..., n] or [n]; l, u: [B..., m] or [m] (``+-inf`` for a missing side).
+    A_values: optional [B..., nnz(A)] per-item values of A in A's CSC data order.
+    P_values: optional [B..., nnz(triu(P))] per-item values of the upper triangle of P in
+      CSC data order.
+    valid: optional [B...] items to solve; the others get ``initial`` (or zeros) and the
+      status SKIPPED.
+    initial: optional [B..., n] warm start.
+    variable_shape: when set, the first prod(variable_shape) variables are reshaped to
+      ``[B..., *variable_shape]`` in the result's ``solution`` (the full x goes to
+      ``extras["x"]``); e.g. ``(F, 4)`` for a trajectory.
+    offset: optional [B..., *variable_shape] added to the reshaped solution (the lowering
+      solves in a frame local to the current state and shifts back with this).
+    constant: optional [B...] objective constant (so 0.5 x'Px + q'x + constant is the
+      energy of the factor graph the QP came from).
+    """
+
+    P: Any
+    q: np.ndarray
+    A: Any
+    l: np.ndarray
+    u: np.ndarray
+    A_values: np.ndarray | None = None
+    P_values: np.ndarray | None = None
+    valid: np.ndarray | None = None
+    initial: np.ndarray | None = None
+    variable_shape: tuple[int, ...] | None = None
+    offset: np.ndarray | None = None
+    constant: np.ndarray | None = None
+
+    problem_class = ProblemClass.QP
+
+    def __post_init__(self):
+        import scipy.sparse as sp
+
+        P = sp.csc_matrix(self.P, dtype=np.float64)
+        A = sp.csc_matrix(self.A, dtype=np.float64)
+        P.sort_indices()
+        A.sort_indices()
+        n = P.shape[0]
+        if P.shape != (n, n) or A.shape[1] != n:
+            raise ValueError(f"QuadraticProgram: P {P.shape} and A {A.shape} do not match")
+        m = A.shape[0]
+        q = np.asarray(self.q, dtype=np.float64)
+        l = np.asarray(self.l, dtype=np.float64)
+        u = np.asarray(self.u, dtype=np.float64)
+        if q.shape[-1:] != (n,) or l.shape[-1:] != (m,) or u.shape[-1:] != (m,):
+            raise ValueError(f"QuadraticProgram: q {q.shape}, l {l.shape}, u {u.shape} do "
+                             f"not match n={n}, m={m}")
+        object.__setattr__(self, "P", P)
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "q", q)
+        object.__setattr__(self, "l", l)
+        object.__setattr__(self, "u", u)
+        if self.A_values is not None and np.shape(self.A_values)[-1] != A.nnz:
+            raise ValueError(f"QuadraticProgram: A_values has {np.shape(self.A_values)[-1]} "
+                             f"values per item, A has {A.nnz} nonzeros")
+
+    @property
+    def num_variables(self) -> int:
+        return self.P.shape[0]
+
+    @property
+    def num_constraints(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        shapes = [self.q.shape[:-1], self.l.shape[:-1], self.u.shape[:-1]]
+        for extra in (self.A_values, self.P_values, self.valid, self.initial):
+            if extra is not None:
+                shapes.append(np.shape(extra)[:-1] if extra is not self.valid
+                              else np.shape(extra))
+        return np.broadcast_shapes(*shapes)
+
+    def item(self, name: str, flat_index: int) -> np.ndarray | None:
+        """The vector ``name`` (q, l, u, A_values, P_values, initial) of one batch item,
+        broadcasting the unbatched ones."""
+        a = getattr(self, name)
+        if a is None:
+            return None
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim > 1:  # contiguous copies: C backends read raw memory
+            a = np.broadcast_to(a, self.batch_shape + a.shape[-1:]).reshape(
+                -1, a.shape[-1])[flat_index]
+        return np.ascontiguousarray(a)
+
+    def pattern_key(self) -> tuple:
+        """Hashable key of the sparsity pattern (backends cache set-ups on it)."""
+        P, A = self.P, self.A
+        return (P.shape[0], A.shape[0], hash(P.indptr.tobytes()), hash(P.indices.tobytes()),
+                hash(A.indptr.tobytes()), hash(A.indices.tobytes()),
+                hash(np.isfinite(self.l).reshape(-1, max(A.shape[0], 1))[:1].tobytes())
+                if A.shape[0] else 0,
+                hash(np.isfinite(self.u).reshape(-1, max(A.shape[0], 1))[:1].tobytes())
+                if A.shape[0] else 0)
+
+    def replace(self, **changes) -> "QuadraticProgram":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class TrajectoryNLP:
+    """The whole MPS factor graph of one joint candidate as a nonlinear program.
+
+    Variables: the states ``s_i^t = [x, y, vx, vy]`` of the agents with ``valid`` set,
+    over F steps (positions local to each agent's current position inside the backend).
+    Objective: the smoothing factors f_M, f_G, f_L, f_A of those agents, plus the
+    obstacle factor f_O over the listed road-edge points and the collision factor f_C
+    over the listed ordered pairs, as Gaussian fields (mps_opt.factors.fields) with the
+    max over points replaced by a smooth maximum (the backend's docstring says which).
+
+    anchors: [N, F, 2], goals: [N, 2], current: [N, 4] (one frame, e.g. the scene frame).
+    valid: [N] agents that are variables; the others stay at ``initial`` and must not
+      appear in ``pairs``.
+    initial: [N, F, 4] warm start, e.g. the smoothed proposal.
+    heading: [N, F] headings the fields and boxes are rotated to (held fixed, rad).
+    length, width: [N] box sizes (m).
+    edge_points: [N, F, P, 2] road-edge points near each agent-step; ``edge_mask``
+      [N, F, P] marks the real ones.
+    pairs: [Q, 3] int (i, j, t): agent j's 9 box points in agent i's field at step t
+      (ordered; list both orders for f_C as scored).
+    length_scale, width_scale: field sigmas = scale * (length / 2, width / 2), at least
+      5 cm (as mps_opt.factors.fields.FieldParams).
+    smooth_max_temperature: tau of the log-sum-exp smooth max.
+    """
+
+    anchors: np.ndarray
+    goals: np.ndarray
+    current: np.ndarray
+    valid: np.ndarray
+    initial: np.ndarray
+    heading: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    edge_points: np.ndarray
+    edge_mask: np.ndarray
+    pairs: np.ndarray
+    weights: SmoothingWeights = SmoothingWeights()
+    obstacle_weight: float = 1.0
+    collision_weight: float = 1.0
+    length_scale: float = 1.0
+    width_scale: float = 1.0
+    smooth_max_temperature: float = 0.05
+
+    problem_class = ProblemClass.NLP

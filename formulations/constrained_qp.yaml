@@ -1,0 +1,44 @@
+# two_step's smoothing as a sparse QP with hard limits (speed / acceleration per agent
+# type, keep-off-road-edge half-planes at the anchors), then f_O + f_C scoring and
+# softmin. Only trajectories whose unconstrained optimum violates a limit are solved as
+# QPs (the others are already optimal).
+name: constrained_qp
+solver: clarabel     # interior point: 6x faster than OSQP here at the accuracy the agreement tests need
+dt: 0.1
+temperature: 1.0
+weights:
+  motion: 1.0
+  goal: 1.0
+  linear_motion: 1.0
+  velocity_change: 2.0
+  obstacle: 1.0
+  collision: 1.0
+field:
+  length_scale: 1.0
+  width_scale: 1.0
+  cutoff: 3.0
+  road_edge_spacing: 0.5
+  obstacle_neighbors: 8
+  grid_cell: 1.0
+  min_speed: 0.5
+limits:
+  enabled: true
+  speed:          # m/s; null = no limit
+    vehicle: 35.0
+    pedestrian: 5.0
+    cyclist: 15.0
+    other: null
+  acceleration:   # m/s^2
+    vehicle: 6.0
+    pedestrian: 3.0
+    cyclist: 4.0
+    other: null
+  polygon_sides: 8   # |v| <= v_max as an inscribed polygon
+road_edge:
+  enabled: true
+  margin: 0.2        # m beyond the box half width
+  radius: 5.0        # only edges this close to an anchor constrain it
+  agent_types: [vehicle]
+  grid_cell: 1.0
+screen: true         # QP only where the unconstrained optimum violates a limit
+tolerance: 1.0e-6

@@ -1,0 +1,43 @@
+# All agents of a candidate jointly: smoothing + separating-hyperplane collision rows and
+# road-edge half-planes (L1 slack penalty) by trust-region sequential convex programming.
+# Refines the best refine_top candidates after two_step scoring, then softmin among them.
+name: scp
+solver: osqp          # QP backend of the convexified subproblems
+smoother: closed_form # the two_step smoothing before the joint refinement
+dt: 0.1
+temperature: 1.0
+weights:
+  motion: 1.0
+  goal: 1.0
+  linear_motion: 1.0
+  velocity_change: 2.0
+  obstacle: 1.0
+  collision: 1.0
+field:
+  length_scale: 1.0
+  width_scale: 1.0
+  cutoff: 3.0
+  road_edge_spacing: 0.5
+  obstacle_neighbors: 8
+  grid_cell: 1.0
+  min_speed: 0.5
+refine_top: 1          # M
+collision_margin: 0.1  # m between boxes
+road_margin: 0.2       # m between a box and a road edge
+road_agent_types: [vehicle]
+road_radius: 5.0       # m: edges farther away are ignored
+road_grid_cell: 1.0
+road_cap: 3.0          # m of off-road violation counted at most (deeper: left alone)
+penalty: 100.0         # merit per metre of violation per step
+trust_radius: 2.0      # m
+trust_min: 0.02
+trust_max: 3.0
+max_iterations: 15     # QPs per candidate
+heading_rounds: 3      # SCP rounds with box headings refreshed from the velocities
+time_limit: 10.0       # s per candidate
+accept_ratio: 0.1
+tolerance: 0.01        # stop when the predicted decrease < tolerance * (1 + merit)
+qp_options:            # passed to the QP backend for the subproblems
+  eps_abs: 1.0e-4
+  eps_rel: 1.0e-4
+  max_iter: 20000

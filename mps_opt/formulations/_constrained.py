@@ -1,0 +1,168 @@
+"""The smoothing QP of one trajectory with hard limits (the core of ``constrained_qp``).
+
+The limits act on the *positions* (what the simulator outputs and the kinematic metrics
+see): the velocity variables of the smoothing states are tied to the positions only
+softly (f_L), so a bound on them alone would not bound the motion. Per trajectory
+(variables as :mod:`mps_opt.lowering`, positions local to s^0, p^0 = 0 and
+p^-1 = -v^0 dt), with S polygon sides and directions ``a_k = (cos 2 pi k/S, sin 2 pi k/S)``:
+
+- speed: ``a_k . (p^t - p^(t-1)) <= h_t dt`` for t = 1..F. The polygon is inscribed in
+  the circle of radius v_max (inradius ``v_max cos(pi/S)``), so the rows imply
+  ``|p^t - p^(t-1)| / dt <= v_max``. An agent already faster than v_max gets
+  ``h_t = max(v_max cos(pi/S), |v^0| - a_max dt cos(pi/S) t)``: it must slow down at
+  the allowed rate, which keeps the rows feasible.
+- acceleration: ``a_k . (p^t - 2 p^(t-1) + p^(t-2)) <= a_max dt^2 cos(pi/S)``, t = 1..F
+  (so the finite-difference acceleration is at most a_max).
+- keep off the road edge: ``n_t . p^t >= n_t . c_t + r`` with (n_t, c_t) the half-plane
+  of the road-edge segment nearest to the *anchor* a^t (road side = port side of the
+  edge polyline), ``r = min(margin + width / 2, max(clearance of s^0, 0))``: the box half
+  width plus a margin, but never more clearance than the agent has now (a parked car at
+  the curb is not pushed away, and step 1 stays feasible).
+
+Rows that do not apply (no limit for the agent's type, no edge within the radius) keep
+the shared pattern with a zero row (``0 >= -1``) or a far bound, so one solver set-up
+serves the batch.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import scipy.sparse as sp
+
+from mps_opt.lowering import (smoothing_qp_matrices, smoothing_q, smoothing_rhs,
+                              state_index, trajectory_offset)
+from mps_opt.problems import QuadraticProgram, SmoothingWeights
+
+_FREE = 1.0e6  # bound of a row that does not apply (finite, so the pattern stays fixed)
+
+
+@functools.lru_cache(maxsize=16)
+def constraint_pattern(horizon: int, sides: int):
+    """(A pattern [m, 4F] CSC, perm [nnz] COO entry of each CSC nonzero, const [E] the
+    constant COO values (NaN for per-item road-row entries), road_entries [F, 2] COO
+    indices of the (n_x, n_y) entries of each road row, directions [S, 2])."""
+    F, S = horizon, sides
+    ang = 2 * np.pi * np.arange(S) / S
+    a = np.stack([np.cos(ang), np.sin(ang)], -1)
+    rows, cols, vals = [], [], []
+    t = np.repeat(np.arange(1, F + 1), S)
+    k = np.tile(np.arange(S), F)
+    r_speed = (t - 1) * S + k
+    for comp in (0, 1):  # speed rows: p^t - p^(t-1)
+        rows.append(r_speed); cols.append(state_index(t, comp)); vals.append(a[k, comp])
+        m = t >= 2
+        rows.append(r_speed[m]); cols.append(state_index(t[m] - 1, comp))
+        vals.append(-a[k[m], comp])
+    r_acc = F * S + r_speed
+    for comp in (0, 1):  # acceleration rows: p^t - 2 p^(t-1) + p^(t-2)
+        rows.append(r_acc); cols.append(state_index(t, comp)); vals.append(a[k, comp])
+        m = t >= 2
+        rows.append(r_acc[m]); cols.append(state_index(t[m] - 1, comp))
+        vals.append(-2.0 * a[k[m], comp])
+        m = t >= 3
+        rows.append(r_acc[m]); cols.append(state_index(t[m] - 2, comp))
+        vals.append(a[k[m], comp])
+    e0 = sum(len(r) for r in rows)
+    tf = np.arange(1, F + 1)
+    r_road = 2 * F * S + tf - 1
+    rows += [r_road, r_road]
+    cols += [state_index(tf, 0), state_index(tf, 1)]
+    vals += [np.full(F, np.nan), np.full(F, np.nan)]
+    road_entries = np.stack([e0 + np.arange(F), e0 + F + np.arange(F)], -1)
+    rows, cols, vals = map(np.concatenate, (rows, cols, vals))
+    m_rows = 2 * F * S + F
+    tracer = sp.csc_matrix((np.arange(1, len(rows) + 1, dtype=float), (rows, cols)),
+                           shape=(m_rows, 4 * F))
+    tracer.sort_indices()
+    perm = tracer.data.astype(np.int64) - 1
+    pattern = tracer.copy()
+    pattern.data = np.where(np.isnan(vals[perm]), 0.0, vals[perm])
+    return pattern, perm, vals, road_entries, a
+
+
+def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np.ndarray,
+                             weights: SmoothingWeights, speed_max: np.ndarray,
+                             accel_max: np.ndarray, road_normal: np.ndarray,
+                             road_point: np.ndarray, road_on: np.ndarray,
+                             road_clearance: np.ndarray, sides: int = 8,
+                             initial: np.ndarray | None = None) -> QuadraticProgram:
+    """The constrained smoothing QP of B trajectories.
+
+    anchors [B, F, 2], goals [B, 2], current [B, 4] (world); speed_max, accel_max [B]
+    (m/s, m/s^2; inf = no limit); road_normal, road_point [B, F, 2], road_on [B, F]
+    (half-plane applies), road_clearance [B] (r of the module docstring, m);
+    initial [B, F, 4] (world) warm start. Solution: [B, F, 4] world frame.
+    """
+    B, F = anchors.shape[:2]
+    dt = weights.dt
+    P, J, w = smoothing_qp_matrices(F, weights)
+    b = smoothing_rhs(anchors, goals, current, dt)
+    q = smoothing_q(J, w, b)
+    pattern, perm, const, road_entries, a = constraint_pattern(F, sides)
+    S = sides
+    cosf = np.cos(np.pi / S)
+    vals = np.broadcast_to(const, (B, const.size)).copy()
+    vals[:, road_entries[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
+    vals[:, road_entries[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
+    A_values = np.ascontiguousarray(vals[:, perm])
+    v0 = current[:, 2:]
+    speed0 = np.hypot(v0[:, 0], v0[:, 1])
+    tt = np.arange(1, F + 1)
+    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
+    h = np.maximum((speed_max * cosf)[:, None],
+                   np.where(np.isfinite(accel_max)[:, None],
+                            speed0[:, None] - acc_step[:, None] * tt, -np.inf))  # [B, F]
+    h = np.where(np.isfinite(speed_max)[:, None], h * dt, _FREE)
+    u_speed = np.repeat(h, S, axis=1)  # [B, F*S], t-major
+    u_acc = np.broadcast_to(np.where(np.isfinite(accel_max), acc_step * dt, _FREE)[:, None],
+                            (B, F * S)).copy()
+    # t = 1: p^1 - 2 p^0 + p^-1 = p^1 - v^0 dt (local frame)
+    u_acc[:, :S] += np.where(np.isfinite(accel_max)[:, None], (v0 @ a.T) * dt, 0.0)
+    rhs = ((road_point - current[:, None, :2]) * road_normal).sum(-1) + road_clearance[:, None]
+    l_road = np.where(road_on, rhs, -1.0)
+    m = pattern.shape[0]
+    l = np.concatenate([np.full((B, 2 * F * S), -np.inf), l_road], 1)
+    u = np.concatenate([u_speed, u_acc, np.full((B, F), np.inf)], 1)
+    x0 = None
+    if initial is not None:
+        x0 = np.array(initial, float)
+        x0[..., :2] -= current[:, None, :2]
+        x0 = x0.reshape(B, 4 * F)
+    assert l.shape == (B, m)
+    return QuadraticProgram(P=P, q=q, A=pattern, l=np.ascontiguousarray(l),
+                            u=np.ascontiguousarray(u), A_values=A_values, initial=x0,
+                            variable_shape=(F, 4), offset=trajectory_offset(current, F),
+                            constant=np.einsum("...r,r->...", b * b, w))
+
+
+def violations(states: np.ndarray, current: np.ndarray, speed_max: np.ndarray,
+               accel_max: np.ndarray, road_normal: np.ndarray, road_point: np.ndarray,
+               road_on: np.ndarray, road_clearance: np.ndarray, dt: float,
+               sides: int = 8) -> dict[str, np.ndarray]:
+    """[B] largest violation (>= 0) of each kind of row at states [B, F, 4] (world):
+    finite-difference speed (m/s) and acceleration (m/s^2 * dt) against the polygons
+    imposed, road in metres."""
+    B, F = states.shape[:2]
+    _, _, _, _, a = constraint_pattern(F, sides)
+    cosf = np.cos(np.pi / sides)
+    speed0 = np.hypot(current[:, 2], current[:, 3])
+    tt = np.arange(1, F + 1)
+    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf
+    h = np.maximum((speed_max * cosf)[:, None],
+                   np.where(np.isfinite(accel_max)[:, None],
+                            speed0[:, None] - acc_step[:, None] * tt, -np.inf))
+    p = states[..., :2]
+    prev = np.concatenate([current[:, None, :2], p[:, :-1]], 1)
+    fd = (p - prev) / dt  # finite-difference velocity [B, F, 2]
+    proj = fd @ a.T  # [B, F, S]
+    sp_v = np.where(np.isfinite(speed_max)[:, None], proj.max(-1) - h, -np.inf).max(1)
+    fprev = np.concatenate([current[:, None, 2:], fd[:, :-1]], 1)
+    dproj = (fd - fprev) @ a.T
+    ac_v = np.where(np.isfinite(accel_max)[:, None], dproj.max(-1) - acc_step[:, None],
+                    -np.inf).max(1)
+    gap = ((states[..., :2] - road_point) * road_normal).sum(-1) - road_clearance[:, None]
+    rd_v = np.where(road_on, -gap, -np.inf).max(1)
+    return {k: np.maximum(x, 0.0) for k, x in
+            (("speed", sp_v), ("acceleration", ac_v), ("road_edge", rd_v))}

@@ -1,0 +1,139 @@
+"""Shared steps of the joint formulations (scp, nlp): two_step first, pick the best M
+candidates per rollout, refine each jointly, re-score, select among the refined.
+
+The candidates that are not refined get energy inf (not selectable); their factor
+energies stay the two_step ones. A refined candidate whose solve failed keeps its
+smoothed (two_step) states, so the fallback of a failed joint solve is the two_step
+result of that candidate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import Counter
+
+import numpy as np
+
+from mps_opt.data.types import ObjectType
+from mps_opt.factors.graph import CandidateBatch, prepare
+from mps_opt.formulations._boxes import half_extent, separation
+from mps_opt.formulations._road_edges import road_edge_grid
+from mps_opt.formulations.base import Refinement
+from mps_opt.formulations.selection import softmin_draw
+from mps_opt.formulations.two_step import (TwoStep, TwoStepConfig, empty_refinement,
+                                           selected_world, unusable_candidates)
+from mps_opt.problems import SolveStatus
+
+TYPE_NAMES = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN,
+              "cyclist": ObjectType.CYCLIST, "other": ObjectType.OTHER}
+
+
+def two_step_for(config, smoother_config) -> TwoStep:
+    """A two_step formulation with the factor settings of ``config``."""
+    shared = {k: getattr(config, k) for k in ("dt", "temperature", "weights", "field")}
+    return TwoStep(TwoStepConfig(name="two_step", solver=smoother_config.name, **shared),
+                   smoother_config)
+
+
+def road_setup(batch: CandidateBatch, history, agent_types, margin: float, radius: float,
+               cell: float):
+    """(grid or None, kept [K, N], need [K, N]) for keeping agents off road edges:
+    kept = type listed, present and centre on the road now; need = min(margin, box
+    clearance now) (m)."""
+    K, J, N, F = batch.shape
+    types = np.asarray(history.agent_type)
+    sel = np.isin(types, [int(TYPE_NAMES[t]) for t in agent_types if t in TYPE_NAMES])
+    kept = np.zeros((K, N), bool)
+    need = np.full((K, N), margin)
+    sc = history.scenario
+    if not sel.any() or not len(sc.road_map.road_edges):
+        return None, kept, need
+    grid = road_edge_grid(sc.road_map, cell, radius)
+    p0 = batch.current[..., :2] + batch.origin
+    n, c, clear, found = grid.exact_half_planes(p0)
+    found &= np.abs(clear) <= radius
+    box = clear - half_extent(n, batch.heading0, batch.length, batch.width)
+    kept = sel[None] & batch.present & (clear >= 0)  # on the road side of the nearest edge
+    need = np.where(found, np.minimum(margin, box), margin)
+    return grid, kept, need
+
+
+def overlapping_now(batch: CandidateBatch, k: int) -> dict:
+    """{(i, j): separation (m, < 0)} of the unordered pairs whose boxes overlap at the
+    current state of rollout k."""
+    N = batch.shape[2]
+    iu, ju = np.triu_indices(N, 1)
+    if len(iu) == 0:
+        return {}
+    c = batch.current[k, :, :2]
+    h = batch.heading0[k]
+    diag = 0.5 * np.hypot(batch.length, batch.width)
+    near = ((c[iu] - c[ju]) ** 2).sum(-1) < (diag[iu] + diag[ju]) ** 2
+    iu, ju = iu[near], ju[near]
+    sep, _ = separation(c[iu], c[ju], h[iu], h[ju], batch.length[iu], batch.width[iu],
+                        batch.length[ju], batch.width[ju])
+    hit = sep < 0
+    return dict(zip(zip(iu[hit].tolist(), ju[hit].tolist()), sep[hit].tolist()))
+
+
+def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refinement:
+    """two_step, then ``refine_one(batch, states [N, F, 4], k, j) -> (states, status,
+    iterations, info)`` on the best ``formulation.config.refine_top`` candidates of each
+    rollout, re-score, softmin among the refined."""
+    t0 = time.perf_counter()
+    cfg = formulation.config
+    K, J, N, F = proposals.anchors.shape[:4]
+    if N == 0 or J == 0:
+        rng.random(K)
+        return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
+    two = formulation.two_step
+    batch = prepare(history, proposals, cfg.dt)
+    res = two.smooth(batch)
+    states = np.array(res.solution, dtype=np.float64)
+    if not np.isfinite(states).all():
+        states = np.where(np.isfinite(states), states, batch.finite_difference_states())
+    totals, _ = two.scorer.energies(states, batch, history.scenario)
+    E0 = sum(totals.values())
+    E0 = np.where(unusable_candidates(batch) | ~np.isfinite(E0), np.inf, E0)
+    t1 = time.perf_counter()
+    M = max(1, min(int(cfg.refine_top), J))
+    top = np.argsort(E0, axis=1, kind="stable")[:, :M]  # [K, M]
+    counts: Counter = Counter()
+    fallbacks = 0
+    iterations = []
+    infos = []
+    refined = states.copy()
+    for k in range(K):
+        for j in top[k]:
+            if not np.isfinite(E0[k, j]):
+                counts[SolveStatus.SKIPPED.value] += 1
+                continue
+            X, status, its, info = refine_one(batch, states[k, j], k, int(j))
+            counts[SolveStatus(status).value] += 1
+            iterations.append(its)
+            infos.append(info)
+            if info.get("fallback", False):
+                fallbacks += 1
+            refined[k, j] = X
+    t2 = time.perf_counter()
+    kk = np.repeat(np.arange(K), M)
+    jj = top.reshape(-1)
+    sub = dataclasses.replace(batch, anchors=batch.anchors[kk, jj].reshape(K, M, N, F, 2),
+                              goals=batch.goals[kk, jj].reshape(K, M, N, 2),
+                              usable=batch.usable[kk, jj].reshape(K, M, N))
+    sub_states = refined[kk, jj].reshape(K, M, N, F, 4)
+    sub_totals, _ = two.scorer.energies(sub_states, sub, history.scenario)
+    E = np.full((K, J), np.inf)
+    fe = {name: np.array(v, dtype=np.float64) for name, v in totals.items()}
+    Esub = sum(sub_totals.values())
+    E[kk, jj] = np.where(np.isfinite(E0[kk, jj]), Esub.reshape(-1), np.inf)
+    for name, v in sub_totals.items():
+        fe[name][kk, jj] = v.reshape(-1)
+    chosen, _ = softmin_draw(E, cfg.temperature, rng)
+    traj = selected_world(refined.astype(np.float32), chosen, batch)
+    t3 = time.perf_counter()
+    formulation.last_info = infos
+    return Refinement(traj, chosen, E, fe, dict(counts), batch.fallbacks + fallbacks,
+                      {"two_step": t1 - t0, "joint": t2 - t1, "select": t3 - t2},
+                      int(max(iterations)) if iterations else 0)

@@ -1,0 +1,441 @@
+"""Sequential convex programming for one joint candidate (all its agents together).
+
+Merit (what is decreased, exactly):
+    E_smooth(X) + penalty * (sum of pair violations + sum of road-edge violations)
+with, per unordered agent pair and step, ``max(0, margin - sep)`` (``sep`` the SAT box
+separation of :mod:`mps_opt.formulations._boxes`, headings from the velocity direction,
+held when slow) and per agent-step near a road edge ``max(0, need - box clearance)``
+(box clearance = signed distance of the box from the nearest edge segment, positive on
+the road side; ``need = min(road_margin, clearance now)``, so an agent already over an
+edge is not pushed further than it is now), capped at ``road_cap`` metres (deeper
+off-road proposals are left alone: more likely a car park than a road-keeping error).
+Pairs whose boxes already overlap at the current state (logged overlaps: nothing can
+separate them at step 1) need only ``min(margin, separation now + separation_per_step
+* t)`` at step t: never deeper than now, and apart gradually. Agent-steps slower than
+``disc_speed`` are checked as their circumscribed discs (their heading, from the
+velocity, swings with small velocity changes).
+
+The Gaussian fields f_O and f_C are *not* in the merit: their gradient vanishes at exact
+overlap, which stalls SCP; they are kept for scoring the refined candidates.
+
+Iteration k: linearize at X^k with headings and SAT axes held: each pair within reach
+(``margin + 2 * trust radius`` of touching) gets the separating-hyperplane row
+``n . (c_i - c_j) + s >= h_i(n) + h_j(n) + margin``, each agent-step near an edge the
+half-plane row ``n . c + s >= n . e + h(n) + need``, slacks ``s >= 0`` cost
+``penalty * s``; positions stay within the trust box ``|p - p^k|_inf <= radius``. The QP
+(smoothing Hessian of each involved agent, block diagonal) is solved by the configured
+backend. The step is accepted when the true merit decreases by at least ``accept_ratio``
+of the predicted decrease; the radius grows on good steps and shrinks on poor or
+rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
+at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` (TIME_LIMIT). The result
+is the last accepted iterate, so the merit never increases; a candidate whose QPs all
+failed keeps the smoothed (two_step) states and reports the backend's status.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.formulations._boxes import half_extent, separation
+from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
+from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
+
+
+_DEBUG = False
+
+
+@dataclass(frozen=True)
+class SCPSettings:
+    collision_margin: float = 0.1
+    road_margin: float = 0.2
+    penalty: float = 100.0
+    trust_radius: float = 2.0
+    trust_min: float = 0.02
+    trust_max: float = 3.0
+    max_iterations: int = 15
+    time_limit: float = 5.0
+    accept_ratio: float = 0.1
+    tolerance: float = 1e-2  # stop when the predicted decrease < tolerance * (1 + merit)
+    min_speed: float = 0.5
+    slack_quadratic: float = 1e-2
+    heading_rounds: int = 3
+    separation_per_step: float = 0.05  # m/step for pairs overlapping now
+    pair_reach: float = 1.0  # pairs within margin + pair_reach * radius get a row
+    disc_speed: float = 2.0  # m/s: slower agent-steps are checked as discs
+    road_cap: float = 3.0  # m: deeper off-road is not pulled back (a far off-road
+    # proposal is more likely a car park than a road-keeping error)
+
+
+@dataclass(frozen=True)
+class CandidateScene:
+    """One joint candidate in the scene frame. N agents, F steps.
+
+    anchors [N, F, 2], goals [N, 2], current [N, 4], heading0 [N], present [N],
+    length, width [N]; road_kept [N] agents kept on the road, road_need [N] (m);
+    grid: RoadEdgeGrid (world frame) or None; origin [2] (world = frame + origin).
+    """
+
+    anchors: np.ndarray
+    goals: np.ndarray
+    current: np.ndarray
+    heading0: np.ndarray
+    present: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    road_kept: np.ndarray
+    road_need: np.ndarray
+    grid: object
+    origin: np.ndarray
+    overlapping: dict = dataclasses.field(default_factory=dict)  # (i, j) i < j -> sep now
+    heading: np.ndarray | None = None  # [N, F] fixed box headings (None: from velocity)
+    road: tuple | None = None  # held road half-planes (road_half_planes), set per round
+    disc: np.ndarray | None = None  # [N, F] slow agent-steps checked as discs (per round)
+
+
+@dataclass(frozen=True)
+class SCPOutcome:
+    states: np.ndarray  # [N, F, 4]
+    status: SolveStatus
+    iterations: int  # QPs solved
+    accepted: int
+    merit_start: float
+    merit: float
+    violation_start: float
+    violation: float
+    seconds: float
+
+
+def _headings(X, scene, min_speed):
+    """[N, F] box headings: held at those of the starting (smoothed) candidate when
+    given (heading from the velocity direction jumps for slow agents and would make the
+    merit discontinuous), else from X's velocities."""
+    if scene.heading is not None:
+        return scene.heading
+    return headings_from_velocity(X[..., 2:], scene.heading0, min_speed)
+
+
+def _pair_need(i, j, t, scene: CandidateScene, s: SCPSettings) -> np.ndarray:
+    """[P] separation required of pair-steps: the margin, except for pairs whose boxes
+    overlap already at the current state (``scene.overlapping``: pair -> separation now),
+    which may separate at ``separation_per_step`` m per step from where they are (no
+    collision-free answer exists for their first steps)."""
+    need = np.full(len(i), s.collision_margin)
+    if scene.overlapping and len(i):
+        sep0 = np.array([scene.overlapping.get((a, b), np.inf) for a, b in
+                         zip(i.tolist(), j.tolist())])
+        need = np.minimum(need, sep0 + s.separation_per_step * (t + 1))
+    return need
+
+
+def _pairs(X, H, scene: CandidateScene, reach: float):
+    """(i, j, t, sep, axis) of present pairs within ``reach`` of touching."""
+    N, F = H.shape
+    iu, ju = np.triu_indices(N, 1)
+    keep = scene.present[iu] & scene.present[ju]
+    iu, ju = iu[keep], ju[keep]
+    if len(iu) == 0:
+        e = np.zeros(0, np.int64)
+        return e, e, e, np.zeros(0), np.zeros((0, 2))
+    diag = 0.5 * np.hypot(scene.length, scene.width)
+    d = X[iu, :, :2] - X[ju, :, :2]
+    near = (d ** 2).sum(-1) < ((diag[iu] + diag[ju] + reach) ** 2)[:, None]
+    p, t = np.nonzero(near)
+    i, j = iu[p], ju[p]
+    D = scene.disc
+    sep, axis = separation(X[i, t, :2], X[j, t, :2], H[i, t], H[j, t], scene.length[i],
+                           scene.width[i], scene.length[j], scene.width[j],
+                           None if D is None else D[i, t], None if D is None else D[j, t])
+    return i, j, t, sep, axis
+
+
+def _slow(X, s) -> np.ndarray:
+    """[N, F] agent-steps slower than ``disc_speed``: their heading (from the velocity)
+    swings with small changes of the velocity, so they are checked as discs."""
+    return np.hypot(X[..., 2], X[..., 3]) < s.disc_speed
+
+
+def road_half_planes(X, scene: CandidateScene):
+    """(normal [N, F, 2], point [N, F, 2] (frame), on [N, F]): the half-plane of the road
+    edge nearest to each kept agent-step of X (exact nearest segment; none beyond the
+    grid's radius, where the side of the nearest edge says little: car parks, plazas).
+    Held during a round: the signed distance to the *nearest* edge jumps where two edges
+    are equally near with the point on different sides of them, so a merit on it would
+    not be continuous; fixed half-planes are exactly linear."""
+    N, F = X.shape[:2]
+    normal = np.zeros((N, F, 2))
+    point = np.zeros((N, F, 2))
+    on = np.zeros((N, F), bool)
+    if scene.grid is None or not scene.road_kept.any():
+        return normal, point, on
+    idx = np.flatnonzero(scene.road_kept & scene.present)
+    n, c, clear, found = scene.grid.exact_half_planes(X[idx, :, :2] + scene.origin)
+    normal[idx], point[idx] = n, c - scene.origin
+    on[idx] = found & (np.abs(clear) <= scene.grid.radius)
+    return normal, point, on
+
+
+def _road(X, H, scene: CandidateScene):
+    """(i, t, normal, point (frame), box clearance) of the held road half-planes."""
+    if scene.road is None:
+        e = np.zeros(0, np.int64)
+        return e, e, np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+    normal, point, on = scene.road
+    i, t = np.nonzero(on)
+    nn, cc = normal[i, t], point[i, t]
+    box = ((X[i, t, :2] - cc) * nn).sum(-1) - half_extent(
+        nn, H[i, t], scene.length[i], scene.width[i], None if scene.disc is None
+        else scene.disc[i, t])
+    return i, t, nn, cc, box
+
+
+def _smooth_energy(X, scene, weights):
+    e = smoothing_energy(X, scene.anchors, scene.goals, scene.current, weights)
+    return float(np.where(scene.present, e, 0.0).sum())
+
+
+def merit(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings):
+    """(merit, total violation (m)) of states X [N, F, 4]."""
+    H = _headings(X, scene, s.min_speed)
+    i, j, t, sep, _ = _pairs(X, H, scene, s.collision_margin)
+    v_pair = np.maximum(_pair_need(i, j, t, scene, s) - sep, 0.0).sum()
+    ri, _, _, _, box = _road(X, H, scene)
+    v_road = np.clip(scene.road_need[ri] - box, 0.0, s.road_cap).sum()
+    v = float(v_pair + v_road)
+    if _DEBUG:
+        print(f"   merit parts: pair {v_pair:.3f} road {v_road:.3f}")
+    return _smooth_energy(X, scene, weights) + s.penalty * v, v
+
+
+def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
+    """Linearization data at X: pair rows (i, j, t, axis, h_i, h_j) and road rows
+    (i, t, normal, point, extent), only those that can be violated within the trust
+    region (the separation changes by at most 2 * radius, a box clearance by radius)."""
+    H = _headings(X, scene, s.min_speed)
+    reach = s.collision_margin + s.pair_reach * radius
+    pi, pj, pt, psep, paxis = _pairs(X, H, scene, reach)
+    need = _pair_need(pi, pj, pt, scene, s)
+    keep = psep < need + s.pair_reach * radius
+    pi, pj, pt, paxis, need = pi[keep], pj[keep], pt[keep], paxis[keep], need[keep]
+    ri, rt, rn, rc, rbox = _road(X, H, scene)
+    # rows where the violation can appear within the trust region and is below the cap
+    # (a capped hinge is not convex; the rows left out keep their violation at X as a
+    # constant of the model, so the model equals the merit at X)
+    viol = scene.road_need[ri] - rbox
+    keep = (viol > -radius) & (viol < s.road_cap)
+    excluded = float(np.clip(viol[~keep], 0.0, s.road_cap).sum())
+    ri, rt, rn, rc = ri[keep], rt[keep], rn[keep], rc[keep]
+    D = scene.disc
+    hi_ = half_extent(paxis, H[pi, pt], scene.length[pi], scene.width[pi],
+                      None if D is None else D[pi, pt])
+    hj_ = half_extent(paxis, H[pj, pt], scene.length[pj], scene.width[pj],
+                      None if D is None else D[pj, pt])
+    rh = half_extent(rn, H[ri, rt], scene.length[ri], scene.width[ri],
+                     None if D is None else D[ri, rt])
+    return (pi, pj, pt, paxis, hi_ + hj_ + need), (ri, rt, rn, rc, rh), excluded
+
+
+def _components(N: int, pairs, road) -> list[np.ndarray]:
+    """Agents coupled by pair rows, as connected components (each is an independent QP:
+    the objective is separable per agent and a row couples only its pair)."""
+    from scipy.sparse.csgraph import connected_components
+
+    pi, pj = pairs[0], pairs[1]
+    involved = np.zeros(N, bool)
+    involved[pi] = involved[pj] = involved[road[0]] = True
+    if not involved.any():
+        return []
+    g = sp.coo_matrix((np.ones(len(pi)), (pi, pj)), shape=(N, N))
+    _, label = connected_components(g, directed=False)
+    label = np.where(involved, label, -1)
+    return [np.flatnonzero(label == c) for c in np.unique(label[label >= 0])]
+
+
+def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings,
+                  radius: float, agents: np.ndarray, pairs, road, slack_weight: float):
+    """The convexified QP of one component (agents [na]); variables: their states
+    (positions local to s^0, layout of mps_opt.lowering), then one slack per row."""
+    N, F = X.shape[:2]
+    pm = np.isin(pairs[0], agents)
+    rm = np.isin(road[0], agents)
+    pi, pj, pt, paxis, pext = (a[pm] for a in pairs)
+    ri, rt, rn, rc, rh = (a[rm] for a in road)
+    na = len(agents)
+    slot = np.full(N, -1)
+    slot[agents] = np.arange(na)
+    nv = 4 * F
+    P1, J, w = smoothing_qp_matrices(F, weights)
+    m, mr = len(pi), len(ri)
+    ns = m + mr
+    # a small quadratic on the slacks keeps ADMM well conditioned (the merit and the
+    # model stay the exact L1 penalty)
+    P = sp.block_diag([sp.kron(sp.eye(na), P1, format="csc"),
+                       slack_weight * sp.eye(ns, format="csc")], format="csc")
+    b = smoothing_rhs(scene.anchors[agents], scene.goals[agents], scene.current[agents],
+                      weights.dt)
+    q = np.concatenate([smoothing_q(J, w, b).reshape(-1), np.full(ns, s.penalty)])
+    p0 = scene.current[:, :2]
+    var = lambda a, t, k: slot[a] * nv + 4 * t + k  # noqa: E731  (t 0-based)
+    rows, cols, vals, lo, hi = [], [], [], [], []
+    if m:
+        rr = np.arange(m)
+        for k in (0, 1):
+            rows += [rr, rr]; cols += [var(pi, pt, k), var(pj, pt, k)]
+            vals += [paxis[:, k], -paxis[:, k]]
+        rows.append(rr); cols.append(na * nv + rr); vals.append(np.ones(m))
+        lo.append(pext - (paxis * (p0[pi] - p0[pj])).sum(-1))  # pext: h_i + h_j + need
+        hi.append(np.full(m, np.inf))
+    if mr:
+        rr = m + np.arange(mr)
+        for k in (0, 1):
+            rows.append(rr); cols.append(var(ri, rt, k)); vals.append(rn[:, k])
+        rows.append(rr); cols.append(na * nv + rr); vals.append(np.ones(mr))
+        lo.append((rn * (rc - p0[ri])).sum(-1) + rh + scene.road_need[ri])
+        hi.append(np.full(mr, np.inf))
+    r = ns
+    rows.append(r + np.arange(ns)); cols.append(na * nv + np.arange(ns)); vals.append(np.ones(ns))
+    lo.append(np.zeros(ns)); hi.append(np.full(ns, np.inf))
+    r += ns
+    loc = X[agents].copy()
+    loc[..., :2] -= p0[agents][:, None]
+    a_idx = np.repeat(np.arange(na), F * 2)
+    t_idx = np.tile(np.repeat(np.arange(F), 2), na)
+    k_idx = np.tile([0, 1], na * F)
+    cols_t = a_idx * nv + 4 * t_idx + k_idx
+    pos = loc[a_idx, t_idx, k_idx]
+    rows.append(r + np.arange(len(cols_t))); cols.append(cols_t); vals.append(np.ones(len(cols_t)))
+    lo.append(pos - radius); hi.append(pos + radius)
+    r += len(cols_t)
+    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(r, na * nv + ns))
+    l, u = np.concatenate(lo), np.concatenate(hi)
+    x0 = np.concatenate([loc.reshape(-1), np.zeros(ns)])
+    x0[na * nv:] = np.maximum(l[:ns] - A[:ns] @ x0, 0.0)
+    return QuadraticProgram(P=P, q=q, A=A, l=l, u=u, initial=x0)
+
+
+def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeights,
+                  settings: SCPSettings, backend, qp_options: dict | None = None) -> SCPOutcome:
+    """Refine one candidate's states X0 [N, F, 4] (frame) jointly; see module docstring.
+
+    The boxes' headings are held during a round of SCP iterations (heading from the
+    velocity direction jumps for slow agents and would make the merit discontinuous);
+    after a round they are refreshed from the new velocities and, if that exposes new
+    violations, another round runs (``heading_rounds`` at most), within one budget of
+    ``max_iterations`` QPs and ``time_limit`` seconds.
+    """
+    t_start = time.perf_counter()
+    s = settings
+    X = np.array(X0, dtype=np.float64)
+    fixed = scene.heading is not None
+    iters = accepted = 0
+    status = SolveStatus.OPTIMAL
+    f0 = v0 = None
+    for _round in range(1 if fixed else max(1, s.heading_rounds)):
+        sc = scene if fixed else dataclasses.replace(
+            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+        sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
+        f_r, v_r = merit(X, sc, weights, s)
+        if f0 is None:
+            f0, v0 = f_r, v_r
+        if _round > 0 and v_r <= 1e-3:
+            break  # the refreshed headings expose no violation
+        X, status, it, acc, f, v = _rounds(X, sc, weights, s, backend, qp_options or {},
+                                           s.max_iterations - iters,
+                                           s.time_limit - (time.perf_counter() - t_start))
+        iters += it
+        accepted += acc
+        if acc == 0 or iters >= s.max_iterations or status == SolveStatus.TIME_LIMIT:
+            break
+    if not fixed:  # report the merit with the headings the result will be given
+        sc = dataclasses.replace(
+            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+        sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
+        f, v = merit(X, sc, weights, s)
+    if accepted == 0 and not status.ok:
+        X = np.array(X0, dtype=np.float64)  # the two_step result
+    return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start)
+
+
+def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iterations: int,
+            time_limit: float):
+    """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
+    QPs, accepted steps, merit, violation)."""
+    t_start = time.perf_counter()
+    F = X.shape[1]
+    f, v = merit(X, scene, weights, s)
+    radius = s.trust_radius
+    iters = accepted = failures = 0
+    status = SolveStatus.OPTIMAL
+    while True:
+        if iters >= max_iterations:
+            status = SolveStatus.MAX_ITERATIONS
+            break
+        if time.perf_counter() - t_start > time_limit:
+            status = SolveStatus.TIME_LIMIT
+            break
+        pairs, road, excluded = _rows(X, scene, s, radius)
+        comps = _components(X.shape[0], pairs, road)
+        if not comps:
+            break  # nothing can be violated within reach: the smoothing optimum stands
+        new = X.copy()
+        slack_sum = 0.0
+        failed = None
+        for agents in comps:
+            qp = _component_qp(X, scene, weights, s, radius, agents, pairs, road,
+                               s.slack_quadratic)
+            res = backend.solve(qp, **qp_options)
+            x = np.asarray(res.solution).reshape(-1)
+            if not res.status.ok or not np.isfinite(x).all():
+                failed = res.status if not res.status.ok else SolveStatus.NUMERICAL_ERROR
+                break
+            na = len(agents)
+            loc = x[: na * 4 * F].reshape(na, F, 4).copy()
+            loc[..., :2] += scene.current[agents, None, :2]
+            new[agents] = loc
+            # the exact L1 model at the (approximate) QP solution: linearized violations
+            # recomputed from the states, not the solver's slacks
+            ns = qp.num_variables - na * 4 * F
+            xs = x.copy()
+            xs[na * 4 * F:] = 0.0
+            lhs = qp.A[:ns] @ xs
+            slack_sum += float(np.maximum(qp.l[:ns] - lhs, 0.0).sum())
+        iters += 1
+        if failed is not None:
+            failures += 1
+            status = failed
+            radius *= 0.5
+            if failures >= 3 or radius < s.trust_min:
+                break
+            continue
+        failures = 0
+        active = np.concatenate(comps)
+        model = _smooth_energy(new, scene, weights) + s.penalty * (slack_sum + excluded)
+        predicted = f - model
+        if predicted <= s.tolerance * (1.0 + abs(f)):
+            status = SolveStatus.OPTIMAL
+            break
+        f_new, v_new = merit(new, scene, weights, s)
+        rho = (f - f_new) / predicted
+        if _DEBUG:
+            print(f"scp it {iters} radius {radius:.3f} f {f:.2f} model {model:.2f} "
+                  f"new {f_new:.2f} rho {rho:.3f} viol {v_new:.3f}")
+        if rho >= s.accept_ratio:
+            step = np.abs(new[active, :, :2] - X[active, :, :2]).max()
+            X, f, v = new, f_new, v_new
+            accepted += 1
+            if rho > 0.75 and step > 0.9 * radius:
+                radius = min(2.0 * radius, s.trust_max)
+            elif rho < 0.25:
+                radius *= 0.5
+        else:
+            radius *= 0.5
+        if radius < s.trust_min:
+            status = SolveStatus.OPTIMAL_INACCURATE
+            break
+    return X, status, iters, accepted, f, v

@@ -1,0 +1,233 @@
+"""``constrained_qp``: the two_step smoothing as a sparse QP with hard limits the paper
+cannot express, then the same scoring (f_O, f_C) and softmin selection as two_step.
+
+Limits (see :mod:`mps_opt.formulations._constrained` for the exact rows): speed and
+acceleration bounds per agent type (inscribed-polygon linearization of |v| <= v_max,
+|dv/dt| <= a_max), and keep-off-road-edge half-planes linearized at the anchors (nearest
+road-edge segment to each anchor, half-plane on the road side, box half width plus a
+margin).
+
+The QP of a trajectory whose unconstrained optimum (the closed form) already satisfies
+every row *is* solved by that optimum (convex problem, no active constraint), so only the
+trajectories that violate a row go to the QP backend (``screen: false`` sends every one,
+for agreement tests). A failed QP keeps the unconstrained optimum (the two_step answer for
+that trajectory) and counts as a fallback; its status is reported.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+
+import numpy as np
+from pydantic import Field
+
+from mps_opt.data.types import ObjectType
+from mps_opt.factors.graph import CandidateBatch, prepare
+from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
+from mps_opt.formulations._road_edges import road_edge_grid
+from mps_opt.formulations.base import FormulationConfig, Refinement, _Strict
+from mps_opt.formulations.selection import softmin_draw
+from mps_opt.formulations.two_step import (empty_refinement, scorer_from, selected_world,
+                                           unusable_candidates)
+from mps_opt.problems import ProblemClass, SmoothingProblem, SolveStatus
+from mps_opt.proposals.base import ProposalSet
+from mps_opt.scene import SceneHistory
+from mps_opt.solvers.registry import build_backend, check_supports, get_backend
+
+
+class TypeLimits(_Strict):
+    """A limit per agent type; null = no limit for that type."""
+
+    vehicle: float | None = None
+    pedestrian: float | None = None
+    cyclist: float | None = None
+    other: float | None = None
+
+    def per_agent(self, agent_type: np.ndarray) -> np.ndarray:
+        """[N] limits (inf where none) for ObjectType values [N] (UNSET as other)."""
+        table = {ObjectType.VEHICLE: self.vehicle, ObjectType.PEDESTRIAN: self.pedestrian,
+                 ObjectType.CYCLIST: self.cyclist}
+        out = np.full(len(agent_type), np.inf if self.other is None else self.other)
+        for t, v in table.items():
+            out[np.asarray(agent_type) == int(t)] = np.inf if v is None else v
+        return out
+
+
+class LimitsConfig(_Strict):
+    """Speed (m/s) and acceleration (m/s^2) bounds per agent type."""
+
+    enabled: bool = True
+    speed: TypeLimits = TypeLimits(vehicle=35.0, pedestrian=5.0, cyclist=15.0)
+    acceleration: TypeLimits = TypeLimits(vehicle=6.0, pedestrian=3.0, cyclist=4.0)
+    polygon_sides: int = Field(8, ge=4)
+
+
+class RoadEdgeConstraintConfig(_Strict):
+    """Keep-off-road-edge half-planes at the anchors.
+
+    margin: clearance (m) beyond the box half width. radius: only edges within this
+    distance (m) of an anchor constrain it. agent_types: which types are kept on the road.
+    grid_cell: cell (m) of the nearest-segment grid.
+    """
+
+    enabled: bool = True
+    margin: float = Field(0.2, ge=0)
+    radius: float = Field(5.0, gt=0)
+    agent_types: list[str] = ["vehicle"]
+    grid_cell: float = Field(1.0, gt=0)
+
+
+class ConstrainedQPConfig(FormulationConfig):
+    name: str = "constrained_qp"
+    solver: str = "clarabel"
+    limits: LimitsConfig = LimitsConfig()
+    road_edge: RoadEdgeConstraintConfig = RoadEdgeConstraintConfig()
+    screen: bool = True  # only trajectories whose unconstrained optimum violates a row
+    tolerance: float = Field(1e-6, ge=0)  # violation (m, m/s) counted as a violation
+
+
+_TYPE_NAMES = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN,
+               "cyclist": ObjectType.CYCLIST, "other": ObjectType.OTHER}
+
+
+def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: SceneHistory,
+                      scenario) -> dict[str, np.ndarray]:
+    """Constraint data of every candidate trajectory [K, J, N, ...] (frame coordinates).
+
+    speed_max, accel_max [K, J, N]; road_normal, road_point [K, J, N, F, 2];
+    road_on [K, J, N, F]; road_clearance [K, J, N].
+    """
+    K, J, N, F = batch.shape
+    types = np.asarray(history.agent_type)
+    if cfg.limits.enabled:
+        vmax = cfg.limits.speed.per_agent(types)
+        amax = cfg.limits.acceleration.per_agent(types)
+    else:
+        vmax = amax = np.full(N, np.inf)
+    out = {"speed_max": np.broadcast_to(vmax, (K, J, N)),
+           "accel_max": np.broadcast_to(amax, (K, J, N))}
+    normal = np.zeros((K, J, N, F, 2))
+    point = np.zeros((K, J, N, F, 2))
+    on = np.zeros((K, J, N, F), bool)
+    clearance = np.zeros((K, J, N))
+    rc = cfg.road_edge
+    kept = np.isin(types, [int(_TYPE_NAMES[t]) for t in rc.agent_types if t in _TYPE_NAMES])
+    if rc.enabled and kept.any() and len(scenario.road_map.road_edges):
+        grid = road_edge_grid(scenario.road_map, rc.grid_cell, rc.radius)
+        n_sel = np.flatnonzero(kept)
+        a = batch.anchors[:, :, n_sel].astype(np.float64) + batch.origin
+        nrm, cp, _, found = grid.half_planes(a)
+        p0 = batch.current[:, n_sel, :2] + batch.origin  # [K, n, 2]
+        # on the road now by the nearest edge at any distance (the grid only looks within
+        # the radius; an agent off the road now is never pulled onto it)
+        _, _, clear0, _ = grid.exact_half_planes(p0)
+        on_road_now = clear0 >= 0
+        found0 = np.abs(clear0) <= rc.radius
+        want = np.minimum(rc.margin + 0.5 * batch.width[n_sel], np.maximum(clear0, 0.0))
+        want = np.where(found0, want, rc.margin + 0.5 * batch.width[n_sel])
+        ok = (on_road_now & batch.present[:, n_sel])[:, None, :, None]
+        # a half-plane that excludes the agent's current position (the anchor's nearest
+        # edge is another one than the agent's) would force a jump: left out
+        start_ok = ((p0[:, None, :, None, :] - cp) * nrm).sum(-1) >= want[:, None, :, None]
+        normal[:, :, n_sel] = nrm
+        point[:, :, n_sel] = cp - batch.origin
+        on[:, :, n_sel] = found & ok & start_ok
+        clearance[:, :, n_sel] = want[:, None, :]
+    out.update(road_normal=normal, road_point=point, road_on=on, road_clearance=clearance)
+    return out
+
+
+def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
+                      history: SceneHistory, smoothed: np.ndarray):
+    """(states [K, J, N, F, 4] frame, status Counter, fallbacks, iterations, qp count)."""
+    K, J, N, F = batch.shape
+    lim = trajectory_limits(cfg, batch, history, history.scenario)
+    cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
+    flat = lambda a, tail: np.ascontiguousarray(np.broadcast_to(a, (K, J, N) + tail)  # noqa: E731
+                                                ).reshape((-1,) + tail)
+    args = dict(speed_max=flat(lim["speed_max"], ()), accel_max=flat(lim["accel_max"], ()),
+                road_normal=flat(lim["road_normal"], (F, 2)),
+                road_point=flat(lim["road_point"], (F, 2)), road_on=flat(lim["road_on"], (F,)),
+                road_clearance=flat(lim["road_clearance"], ()))
+    X0 = smoothed.reshape(-1, F, 4).astype(np.float64)
+    c = flat(cur, (4,)).astype(np.float64)
+    present = flat(np.broadcast_to(batch.present[:, None], (K, J, N)), ())
+    if cfg.screen:
+        v = violations(X0, c, dt=batch.dt, sides=cfg.limits.polygon_sides, **args)
+        need = present & ((v["speed"] > cfg.tolerance) | (v["acceleration"] > cfg.tolerance)
+                          | (v["road_edge"] > cfg.tolerance))
+    else:
+        need = present.copy()
+    counts = Counter({SolveStatus.OPTIMAL.value: int((present & ~need).sum())})
+    states = X0.copy()
+    idx = np.flatnonzero(need)
+    fallbacks = iterations = 0
+    if len(idx):
+        sub = {k: v[idx] for k, v in args.items()}
+        qp = constrained_smoothing_qp(
+            np.asarray(batch.anchors, np.float64).reshape(-1, F, 2)[idx],
+            np.asarray(batch.goals, np.float64).reshape(-1, 2)[idx], c[idx],
+            batch_weights(cfg), sides=cfg.limits.polygon_sides, initial=X0[idx], **sub)
+        res = backend.solve(qp)
+        st = np.asarray(res.statuses).reshape(-1)
+        good = np.array([SolveStatus(s).ok for s in st], bool)
+        sol = np.asarray(res.solution)
+        good &= np.isfinite(sol).all((-1, -2))
+        states[idx[good]] = sol[good]
+        fallbacks = int((~good).sum())
+        counts.update(SolveStatus(s).value for s in st)
+        iterations = res.iterations
+    return states.reshape(K, J, N, F, 4), counts, fallbacks, iterations, len(idx)
+
+
+def batch_weights(cfg: FormulationConfig):
+    return cfg.weights.smoothing(cfg.dt)
+
+
+class ConstrainedQP:
+    """Smoothing QP with limits (QP backend) -> score -> softmin."""
+
+    Config = ConstrainedQPConfig
+    name = "constrained_qp"
+    problem_class = ProblemClass.QP
+
+    def __init__(self, config: ConstrainedQPConfig | None = None, solver_config=None):
+        from mps_opt.presets import load_preset
+
+        self.config = config or ConstrainedQPConfig()
+        self.solver_config = solver_config or load_preset("solver", self.config.solver)
+        self.backend = build_backend(self.solver_config)
+        check_supports(self.backend, ProblemClass.QP)
+        self.smoother = get_backend("closed_form", dtype="float64")
+        self.scorer = scorer_from(self.config)
+
+    def refine(self, history: SceneHistory, proposals: ProposalSet,
+               rng: np.random.Generator) -> Refinement:
+        t0 = time.perf_counter()
+        K, J, N, F = proposals.anchors.shape[:4]
+        if N == 0 or J == 0:
+            rng.random(K)
+            return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
+        batch = prepare(history, proposals, self.config.dt)
+        t1 = time.perf_counter()
+        smooth = self.smoother.solve(SmoothingProblem(
+            anchors=batch.anchors, goals=batch.goals,
+            current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
+            weights=batch_weights(self.config)))
+        t2 = time.perf_counter()
+        states, counts, fallbacks, iters, nqp = solve_constrained(
+            self.config, self.backend, batch, history, np.asarray(smooth.solution))
+        self.last_qp_count = nqp  # diagnostics: trajectories that went to the QP backend
+        t3 = time.perf_counter()
+        totals, _ = self.scorer.energies(states, batch, history.scenario)
+        E = sum(totals.values())
+        E = np.where(unusable_candidates(batch) | ~np.isfinite(E), np.inf, E)
+        t4 = time.perf_counter()
+        chosen, _ = softmin_draw(E, self.config.temperature, rng)
+        traj = selected_world(states, chosen, batch)
+        t5 = time.perf_counter()
+        return Refinement(traj, chosen, E, totals, dict(counts), batch.fallbacks + fallbacks,
+                          {"prepare": t1 - t0, "smooth": t2 - t1, "qp": t3 - t2,
+                           "score": t4 - t3, "select": t5 - t4},
+                          iters)

@@ -1,0 +1,132 @@
+"""``nlp``: the whole factor graph of a candidate (f_M, f_G, f_L, f_A, f_O, f_C of every
+agent) as one CasADi NLP solved by IPOPT, warm-started at the smoothed (two_step)
+proposal. The paper's max over points is the log-mean-exp smooth maximum (see
+:mod:`mps_opt.solvers._ipopt_nlp`); headings of fields and boxes are held at the warm
+start.
+
+Only the best ``refine_top`` (M) candidates of each rollout after two_step scoring are
+refined; the refined ones are re-scored with the exact factors (mps_opt.factors) and j*
+is drawn by softmin among them. The NLP holds the agents that have a collision pair
+(centres within reach of each other's field, plus ``pair_buffer``) or road-edge points
+near them at the warm start; the others keep their smoothing optimum (exact: without
+f_O / f_C terms an agent's optimum is its smoothing optimum). A solve that fails, or
+whose refined energy is higher than the warm start's, keeps the two_step states
+(fallback) and counts its status.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from mps_opt.factors.graph import edge_index
+from mps_opt.formulations._joint import refine_jointly, two_step_for
+from mps_opt.formulations.base import FormulationConfig
+from mps_opt.problems import ProblemClass, SolveStatus, TrajectoryNLP
+from mps_opt.solvers.registry import build_backend, check_supports
+
+
+class NLPConfig(FormulationConfig):
+    name: str = "nlp"
+    solver: str = "ipopt"
+    smoother: str = "closed_form"
+    refine_top: int = Field(1, ge=1)
+    smooth_max_temperature: float = Field(0.05, gt=0)
+    pair_buffer: float = Field(2.0, ge=0)  # m added to the pair / edge-point reach
+    max_cpu_time: float = Field(10.0, gt=0)  # s per candidate (IPOPT max_cpu_time)
+
+
+def candidate_nlp(cfg: NLPConfig, batch, scenario, scorer, X0, k: int, j: int) -> TrajectoryNLP:
+    """The TrajectoryNLP of candidate (k, j) warm-started at X0 [N, F, 4] (scene frame)."""
+    K, J, N, F = batch.shape
+    fields = scorer.fields
+    H = scorer.headings(X0[None, None].astype(np.float32),
+                        _one(batch, k)).reshape(N, F).astype(np.float64)
+    length, width = batch.length, batch.width
+    reach = fields.reach(length, width) + cfg.pair_buffer
+    half_diag = 0.5 * np.hypot(length, width)
+    present = batch.present[k]
+    iu, ju = np.nonzero(present[:, None] & present[None, :] & ~np.eye(N, dtype=bool))
+    d2 = ((X0[iu, :, :2] - X0[ju, :, :2]) ** 2).sum(-1)  # [P, F]
+    near = d2 < ((reach[iu] + half_diag[ju]) ** 2)[:, None]
+    p, t = np.nonzero(near)
+    pairs = np.stack([iu[p], ju[p], t], -1).astype(np.int64)
+    radius = float(reach.max()) + 1.0
+    index = edge_index(scenario, batch.origin, scorer.edges, radius)
+    pts = index.nearby(X0[..., :2].reshape(-1, 2)).astype(np.float64)  # [N*F, k, 2]
+    P = pts.shape[1]
+    pts = pts.reshape(N, F, P, 2)
+    dist2 = ((pts - X0[:, :, None, :2]) ** 2).sum(-1)
+    mask = (dist2 < (reach[:, None, None] ** 2)) & present[:, None, None]
+    active = mask.any((1, 2))
+    if len(pairs):
+        active[pairs[:, 0]] = active[pairs[:, 1]] = True
+    w = cfg.weights
+    return TrajectoryNLP(
+        anchors=np.asarray(batch.anchors[k, j], np.float64),
+        goals=np.asarray(batch.goals[k, j], np.float64), current=batch.current[k],
+        valid=active, initial=X0, heading=H, length=length, width=width,
+        edge_points=pts, edge_mask=mask, pairs=pairs, weights=w.smoothing(cfg.dt),
+        obstacle_weight=w.obstacle, collision_weight=w.collision,
+        length_scale=fields.length_scale, width_scale=fields.width_scale,
+        smooth_max_temperature=cfg.smooth_max_temperature)
+
+
+def _one(batch, k):
+    """The batch restricted to rollout k and one candidate (for the heading helper)."""
+    import dataclasses
+
+    return dataclasses.replace(batch, current=batch.current[k:k + 1],
+                               heading0=batch.heading0[k:k + 1],
+                               present=batch.present[k:k + 1],
+                               anchors=batch.anchors[k:k + 1, :1], goals=batch.goals[k:k + 1, :1],
+                               usable=batch.usable[k:k + 1, :1])
+
+
+class NLP:
+    Config = NLPConfig
+    name = "nlp"
+    problem_class = ProblemClass.NLP
+
+    def __init__(self, config: NLPConfig | None = None, solver_config=None):
+        from mps_opt.presets import load_preset
+
+        self.config = config or NLPConfig()
+        self.solver_config = solver_config or load_preset("solver", self.config.solver)
+        self.backend = build_backend(self.solver_config)
+        check_supports(self.backend, ProblemClass.NLP)
+        self.two_step = two_step_for(self.config, load_preset("solver", self.config.smoother))
+        self.last_info: list[dict] = []
+
+    def refine(self, history, proposals, rng: np.random.Generator):
+        cfg = self.config
+        scorer = self.two_step.scorer
+
+        def one(batch, X0, k, j):
+            nlp = candidate_nlp(cfg, batch, history.scenario, scorer, X0, k, j)
+            res = self.backend.solve(nlp, max_cpu_time=cfg.max_cpu_time)
+            X = np.asarray(res.solution)
+            usable = res.status in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE,
+                                    SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT) \
+                and np.isfinite(X).all()
+            info = {"iterations": res.iterations, "seconds": res.seconds,
+                    "status": res.status.value, **{k2: v for k2, v in res.extras.items()
+                                                   if isinstance(v, (int, float))}}
+            if usable:  # never worse than the warm start on the exact energies
+                sub = _sub(batch, k, j)
+                e0 = sum(scorer.energies(X0[None, None], sub, history.scenario)[0].values())
+                e1 = sum(scorer.energies(X[None, None], sub, history.scenario)[0].values())
+                usable = bool(e1 <= e0)
+                info.update(energy_start=float(np.sum(e0)), energy=float(np.sum(e1)))
+            info["fallback"] = not usable
+            return (X if usable else X0), res.status, res.iterations, info
+
+        return refine_jointly(self, history, proposals, rng, one)
+
+
+def _sub(batch, k, j):
+    import dataclasses
+
+    return dataclasses.replace(_one(batch, k), anchors=batch.anchors[k:k + 1, j:j + 1],
+                               goals=batch.goals[k:k + 1, j:j + 1],
+                               usable=batch.usable[k:k + 1, j:j + 1])

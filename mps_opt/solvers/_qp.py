@@ -1,0 +1,184 @@
+"""Shared plumbing of the QP backends (osqp, clarabel, cvxpy).
+
+Each backend solves one item of a :class:`~mps_opt.problems.QuadraticProgram` at a time
+through an object set up once per sparsity pattern; this module loops over the batch
+(optionally over a thread pool: OSQP and Clarabel release the GIL while solving),
+assembles the :class:`SolveResult` and lowers a :class:`SmoothingProblem` to a QP and
+back. Failed items never raise: they get a status, and for smoothing problems the
+unrefined anchors as the solution (velocities by finite differences).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Protocol
+
+import numpy as np
+
+from mps_opt.lowering import smoothing_to_qp
+from mps_opt.problems import (ProblemClass, QuadraticProgram, SmoothingProblem, SolveResult,
+                              SolveStatus)
+
+# The order in which item statuses decide the status of the whole call (worst first).
+_SEVERITY = [SolveStatus.INVALID_INPUT, SolveStatus.NUMERICAL_ERROR, SolveStatus.INFEASIBLE,
+             SolveStatus.TIME_LIMIT, SolveStatus.MAX_ITERATIONS,
+             SolveStatus.OPTIMAL_INACCURATE, SolveStatus.OPTIMAL, SolveStatus.SKIPPED]
+
+
+def overall_status(statuses) -> SolveStatus:
+    present = set(statuses)
+    if not present:
+        return SolveStatus.SKIPPED
+    for s in _SEVERITY:
+        if s in present:
+            return s
+    return SolveStatus.NUMERICAL_ERROR
+
+
+class ItemSolver(Protocol):
+    """Solves items of one pattern. Created per thread (solver objects are stateful)."""
+
+    def solve_item(self, q, l, u, A_values, P_values, x0) -> tuple[np.ndarray | None, SolveStatus, int]: ...
+
+
+def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver],
+                     threads: int, backend: str) -> SolveResult:
+    """Solve every valid item of ``qp``; [B..., n] x (or the reshaped variables)."""
+    start = time.perf_counter()
+    batch = qp.batch_shape
+    B = int(np.prod(batch)) if batch else 1
+    n = qp.num_variables
+    valid = np.ones(B, bool) if qp.valid is None else np.broadcast_to(qp.valid, batch).reshape(-1).copy()
+    finite = np.ones(B, bool)
+    for name in ("q", "A_values", "P_values"):
+        a = getattr(qp, name)
+        if a is not None and np.ndim(a) > 1:
+            finite &= np.isfinite(np.broadcast_to(a, batch + a.shape[-1:])).reshape(
+                B, a.shape[-1]).all(1)
+        elif a is not None:
+            finite &= bool(np.isfinite(a).all())
+    for name in ("l", "u"):  # bounds may be infinite, never NaN
+        a = getattr(qp, name)
+        nan = np.isnan(np.broadcast_to(a, batch + a.shape[-1:])).reshape(B, a.shape[-1]).any(1) \
+            if a.ndim > 1 else np.full(B, bool(np.isnan(a).any()))
+        finite &= ~nan
+    x = np.zeros((B, n))
+    if qp.initial is not None:
+        x[:] = np.broadcast_to(qp.initial, batch + (n,)).reshape(B, n)
+    statuses = np.empty(B, dtype=object)  # np.full would turn the str enum into text
+    statuses[:] = [SolveStatus.SKIPPED] * B
+    for b in np.flatnonzero(valid & ~finite):
+        statuses[b] = SolveStatus.INVALID_INPUT
+    iters = np.zeros(B, int)
+    todo = np.flatnonzero(valid & finite)
+
+    def run_chunk(idx: np.ndarray) -> None:
+        if len(idx) == 0:
+            return
+        solver = make_solver()
+        prev = None
+        for b in idx:
+            x0 = qp.item("initial", b) if qp.initial is not None else prev
+            try:
+                xb, st, it = solver.solve_item(qp.item("q", b), qp.item("l", b), qp.item("u", b),
+                                               qp.item("A_values", b), qp.item("P_values", b), x0)
+            except Exception:  # noqa: BLE001 - a backend failure is a status, never a crash
+                xb, st, it = None, SolveStatus.NUMERICAL_ERROR, 0
+            if xb is not None and np.isfinite(xb).all():
+                x[b] = xb
+                prev = xb
+            elif st.ok:
+                st = SolveStatus.NUMERICAL_ERROR
+            statuses[b] = st
+            iters[b] = it
+
+    threads = max(1, min(int(threads), len(todo)))
+    chunks = np.array_split(todo, threads) if len(todo) else []
+    if threads > 1:
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(run_chunk, chunks))
+    else:
+        for c in chunks:
+            run_chunk(c)
+
+    statuses = np.array([SolveStatus(s) for s in statuses] + [None], dtype=object)[:-1]
+    extras = {"status_counts": dict(Counter(s.value for s in statuses)),
+              "mean_iterations": float(iters[todo].mean()) if len(todo) else 0.0}
+    solution = x.reshape(batch + (n,))
+    if qp.variable_shape is not None:
+        k = int(np.prod(qp.variable_shape))
+        extras["x"] = solution
+        solution = solution[..., :k].reshape(batch + tuple(qp.variable_shape))
+        if qp.offset is not None:
+            solution = solution + qp.offset
+    return SolveResult(solution=solution, status=overall_status(statuses[todo]) if len(todo)
+                       else overall_status(statuses), iterations=int(iters.max()) if B else 0,
+                       seconds=time.perf_counter() - start, backend=backend,
+                       statuses=statuses.reshape(batch), extras=extras)
+
+
+def anchor_states(anchors: np.ndarray, current: np.ndarray, dt: float) -> np.ndarray:
+    """[B..., F, 4] states that follow the anchors, velocities by backward differences
+    (the fallback of a failed smoothing solve)."""
+    prev = np.concatenate([current[..., None, :2], anchors[..., :-1, :]], axis=-2)
+    return np.concatenate([anchors, (anchors - prev) / dt], axis=-1)
+
+
+def solve_smoothing_via_qp(problem: SmoothingProblem, solve_qp: Callable[[QuadraticProgram], SolveResult]) -> SolveResult:
+    """Lower a smoothing problem, solve it as a QP, replace failed items by the anchors."""
+    start = time.perf_counter()
+    anchors = np.asarray(problem.anchors, float)
+    current = np.asarray(problem.current, float)
+    goals = np.asarray(problem.goals, float)
+    batch = problem.batch_shape
+    finite = (np.isfinite(anchors).all((-1, -2)) & np.isfinite(goals).all(-1)
+              & np.isfinite(current).all(-1))
+    valid = finite if problem.valid is None else finite & np.asarray(problem.valid, bool)
+    safe = SmoothingProblem(anchors=np.where(finite[..., None, None], anchors, 0.0),
+                            goals=np.where(finite[..., None], goals, 0.0),
+                            current=np.where(finite[..., None], current, 0.0),
+                            weights=problem.weights, valid=valid, initial=problem.initial)
+    res = solve_qp(smoothing_to_qp(safe))
+    statuses = np.array([SolveStatus(s) for s in np.asarray(res.statuses).reshape(-1)] + [None],
+                        dtype=object)[:-1].reshape(batch)
+    asked = ~finite & (True if problem.valid is None else np.asarray(problem.valid, bool))
+    for b in zip(*np.nonzero(np.broadcast_to(asked, batch))):
+        statuses[b] = SolveStatus.INVALID_INPUT
+    bad = np.vectorize(lambda s: not s.ok, otypes=[bool])(statuses) if statuses.size else \
+        np.zeros(batch, bool)
+    fallback = anchor_states(anchors, current, problem.weights.dt)
+    solution = np.where(bad[..., None, None], fallback, res.solution)
+    if problem.initial is not None:  # items not asked for are returned as given
+        skip = ~np.asarray(valid if problem.valid is None else problem.valid, bool)
+        solution = np.where(skip[..., None, None], problem.initial, solution)
+    extras = dict(res.extras)
+    extras.pop("x", None)
+    extras["fallbacks"] = int(bad.sum())
+    extras["status_counts"] = dict(Counter(s.value for s in statuses.reshape(-1)))
+    wanted = np.ones(batch, bool) if problem.valid is None else np.asarray(problem.valid, bool)
+    todo = statuses[np.broadcast_to(wanted, batch)] if statuses.size else []
+    return res.replace(solution=solution, statuses=statuses, extras=extras,
+                       status=overall_status(list(todo)) if len(todo) else SolveStatus.SKIPPED,
+                       seconds=time.perf_counter() - start)
+
+
+class QPBackendBase:
+    """Dispatch on the problem type; subclasses implement ``solve_qp``."""
+
+    name = "qp"
+    problem_classes = frozenset({ProblemClass.LEAST_SQUARES, ProblemClass.QP})
+
+    def solve(self, problem, **kw) -> SolveResult:
+        if isinstance(problem, SmoothingProblem):
+            return solve_smoothing_via_qp(problem, lambda qp: self.solve_qp(qp, **kw))
+        if isinstance(problem, QuadraticProgram):
+            return self.solve_qp(problem, **kw)
+        from mps_opt.errors import BackendUnavailable
+
+        raise BackendUnavailable(f"backend {self.name!r} cannot solve a "
+                                 f"{type(problem).__name__}; it solves least squares and QPs")
+
+    def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:  # pragma: no cover
+        raise NotImplementedError

@@ -1,0 +1,142 @@
+"""IPOPT through CasADi, for QPs (and so the smoothing problem) and the MPS factor-graph
+NLP (:class:`~mps_opt.problems.TrajectoryNLP`).
+
+Every NLP is built once per shape with CasADi parameters for the data (q, A's values;
+anchors, goals, current state, headings, road-edge points, ...) and cached; re-solves
+only pass new parameter values and bounds. QPs are built in SX (scalar nodes: fastest
+evaluation). The factor-graph NLP is built from vector-valued MX nodes by default
+(``graph: mx``): in SX it has a node per pair point, and building plus differentiating
+that graph took ~20 s on the 50-agent scene (MX: ~1 s); ``graph: sx`` keeps the scalar
+expansion for small problems. ``mumps_pivot_order`` 5 (METIS) is the default: it was 1.5-3x faster than the
+default ordering on these banded problems (the pip CasADi ships MUMPS only, no HSL).
+
+The NLP objective (``TrajectoryNLP``), per agent i of the candidate and step t:
+
+- the smoothing factors f_M, f_G, f_L, f_A exactly as MISSION.md;
+- f_O: ``w_O * smax_p(phi_i^t(e_p))^2`` over the given road-edge points e_p, and
+- f_C: ``w_C * smax_k(phi_i^t(c_jk^t))^2`` for each listed pair (i, j, t) over the 9
+  box points c_jk of agent j,
+
+where ``phi_i^t(x) = exp(-0.5 (u^2/s_l^2 + v^2/s_w^2))`` with (u, v) the offset of x from
+agent i's position rotated into its (fixed) heading frame, ``s_l = length_scale *
+length/2``, ``s_w = width_scale * width/2`` (mps_opt.factors.fields). The paper takes a
+max over points; here it is the smooth maximum ``smax(z) = tau * log(sum exp(z / tau))``
+(log-sum-exp, shifted by the max at the warm start for numerical safety), an upper bound
+of the max within ``tau * log(P)``. Headings are held at the warm start (heading from the
+velocity direction is not smooth at low speed).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mps_opt.problems import (ProblemClass, QuadraticProgram, SolveResult, SolveStatus,
+                              TrajectoryNLP)
+from mps_opt.solvers._qp import QPBackendBase, solve_qp_batched
+from mps_opt.solvers.registry import SolverConfig
+
+
+class IpoptConfig(SolverConfig):
+    name: str = "ipopt"
+    tol: float = 1e-9
+    max_iter: int = 200
+    max_cpu_time: float = 30.0
+    mumps_pivot_order: int = 5
+    hessian_approximation: str = "exact"
+    warm_start: bool = True
+    threads: int = 1
+    print_level: int = 0
+    graph: str = "mx"  # factor-graph NLP: "mx" (vector nodes, fast build) or "sx"
+
+
+def _status(stats: dict) -> SolveStatus:
+    rs = stats.get("return_status", "")
+    if rs in ("Solve_Succeeded",):
+        return SolveStatus.OPTIMAL
+    if rs in ("Solved_To_Acceptable_Level", "Feasible_Point_Found"):
+        return SolveStatus.OPTIMAL_INACCURATE
+    if rs == "Maximum_Iterations_Exceeded":
+        return SolveStatus.MAX_ITERATIONS
+    if rs in ("Maximum_CpuTime_Exceeded", "Maximum_WallTime_Exceeded"):
+        return SolveStatus.TIME_LIMIT
+    if "Infeasible" in rs:
+        return SolveStatus.INFEASIBLE
+    return SolveStatus.NUMERICAL_ERROR
+
+
+def _opts(cfg: IpoptConfig, warm: bool) -> dict:
+    o = {"ipopt.tol": cfg.tol, "ipopt.max_iter": cfg.max_iter,
+         "ipopt.max_cpu_time": cfg.max_cpu_time, "ipopt.print_level": cfg.print_level,
+         "ipopt.sb": "yes", "print_time": False, "ipopt.mumps_pivot_order": cfg.mumps_pivot_order,
+         "ipopt.hessian_approximation": cfg.hessian_approximation}
+    if warm and cfg.warm_start:
+        o.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                  "ipopt.warm_start_bound_push": 1e-9, "ipopt.warm_start_mult_bound_push": 1e-9})
+    return o
+
+
+class _IpoptQPItemSolver:
+    """One CasADi nlpsol per QP pattern; q and A's values are parameters."""
+
+    def __init__(self, qp: QuadraticProgram, cfg: IpoptConfig):
+        import casadi as ca
+        import scipy.sparse as sp
+
+        self._ca = ca
+        n, m = qp.num_variables, qp.num_constraints
+        x = ca.SX.sym("x", n)
+        q = ca.SX.sym("q", n)
+        A = qp.A.tocsc()
+        a = ca.SX.sym("a", A.nnz)
+        full = sp.csc_matrix(qp.P)
+        Pdm = ca.DM(ca.Sparsity(n, n, full.indptr.tolist(), full.indices.tolist()), full.data)
+        f = 0.5 * ca.dot(x, ca.mtimes(Pdm, x)) + ca.dot(q, x)
+        Asx = ca.SX(ca.Sparsity(m, n, A.indptr.tolist(), A.indices.tolist()), a) if m else None
+        g = ca.mtimes(Asx, x) if m else ca.SX(0, 1)
+        self._A_default = A.data.copy()
+        self._solver = ca.nlpsol("qp", "ipopt", {"x": x, "p": ca.vertcat(q, a), "f": f, "g": g},
+                                 _opts(cfg, warm=False))
+        self._m = m
+
+    def solve_item(self, q, l, u, A_values, P_values, x0):
+        if P_values is not None:
+            return None, SolveStatus.INVALID_INPUT, 0  # P is fixed per pattern here
+        a = self._A_default if A_values is None else np.asarray(A_values, float)
+        args = dict(p=np.concatenate([q, a]), lbg=l, ubg=u)
+        if x0 is not None:
+            args["x0"] = x0
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        return (np.array(sol["x"]).ravel(), _status(stats), int(stats.get("iter_count", 0)))
+
+
+class IpoptBackend(QPBackendBase):
+    name = "ipopt"
+    Config = IpoptConfig
+    problem_classes = frozenset({ProblemClass.LEAST_SQUARES, ProblemClass.QP, ProblemClass.NLP})
+
+    def __init__(self, config: IpoptConfig | None = None, **options):
+        import casadi  # noqa: F401
+
+        self.config = (config or IpoptConfig()).model_copy(update=options)
+        self._nlp_cache: dict[tuple, object] = {}
+
+    def solve(self, problem, **kw) -> SolveResult:
+        if isinstance(problem, TrajectoryNLP):
+            return self.solve_nlp(problem, **kw)
+        return super().solve(problem, **kw)
+
+    def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
+        cfg = self.config.model_copy(update=kw) if kw else self.config
+        t0 = time.perf_counter()
+        res = solve_qp_batched(qp, lambda: _IpoptQPItemSolver(qp, cfg), cfg.threads, self.name)
+        return res.replace(seconds=time.perf_counter() - t0)
+
+    # ------------------------------------------------------------------ factor-graph NLP
+    def solve_nlp(self, nlp: TrajectoryNLP, **kw) -> SolveResult:
+        from mps_opt.solvers._ipopt_nlp import solve_trajectory_nlp
+
+        cfg = self.config.model_copy(update=kw) if kw else self.config
+        return solve_trajectory_nlp(nlp, cfg, self._nlp_cache, _opts, _status)

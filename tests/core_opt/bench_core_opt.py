@@ -1,0 +1,105 @@
+"""Benchmark of the core-opt backends and joint formulations (a script, not a test).
+
+    .venv/bin/python tests/core_opt/bench_core_opt.py smoothing   # N=50, J=60, F=80
+    .venv/bin/python tests/core_opt/bench_core_opt.py scp [K]      # real 50-agent scene
+    .venv/bin/python tests/core_opt/bench_core_opt.py nlp [K]
+
+Anchors: the lane_graph proposal on the bundled real scenario (50 sim agents).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from mps_opt.data.agents import sim_agent_indices
+from mps_opt.data.loading import load_scenario
+from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.factors.graph import prepare
+from mps_opt.formulations._boxes import count_overlaps
+from mps_opt.problems import SmoothingProblem
+from mps_opt.proposals.lane_graph import LaneGraphProposal
+from mps_opt.scene import initial_history
+from mps_opt.solvers.registry import get_backend
+
+
+def scene(K: int, J: int, F: int = 80, seed: int = 0):
+    sc = load_scenario()
+    hist = initial_history(sc, sim_agent_indices(sc), K)
+    props = LaneGraphProposal().propose(hist, F, J, np.random.default_rng(seed))
+    return sc, hist, props
+
+
+def smoothing():
+    sc, hist, props = scene(1, 60)
+    batch = prepare(hist, props, 0.1)
+    K, J, N, F = batch.shape
+    problem = SmoothingProblem(np.asarray(batch.anchors, np.float64), np.asarray(batch.goals, np.float64),
+                               np.broadcast_to(batch.current[:, None], (K, J, N, 4)).copy())
+    ref = get_backend("closed_form", dtype="float64").solve(problem).solution
+    loc = np.abs(ref[..., :2] - problem.current[..., None, :2]).max()
+    rows = []
+    for name, opts in [("closed_form", {}), ("gauss_newton", {}), ("osqp", {}),
+                       ("osqp", {"threads": 2}), ("clarabel", {"threads": 1}),
+                       ("clarabel", {"threads": 2}), ("ipopt", {}),
+                       ("cvxpy", {"solver": "CLARABEL"}), ("cvxpy", {"solver": "OSQP"})]:
+        try:
+            b = get_backend(name, **opts)
+        except Exception as e:  # noqa: BLE001
+            print(name, opts, "unavailable:", e)
+            continue
+        t = time.perf_counter()
+        r = b.solve(problem)
+        dt = time.perf_counter() - t
+        dev = np.abs(np.asarray(r.solution, np.float64) - ref).max()
+        rows.append((name, opts, dt, r.status.value, r.iterations, dev, dev / loc))
+    print(f"smoothing N={N} J={J} F={F} ({N * J} trajectories), one process")
+    print(f"{'backend':32s} {'seconds':>9s} {'status':>10s} {'iters':>6s} {'max dev (m)':>12s} {'rel dev':>9s}")
+    for name, opts, dt, st, it, dev, rel in rows:
+        label = name + (" " + ",".join(f"{k}={v}" for k, v in opts.items()) if opts else "")
+        print(f"{label:32s} {dt:9.3f} {st:>10s} {it:6d} {dev:12.2e} {rel:9.1e}")
+
+
+def joint(kind: str, K: int):
+    from mps_opt.formulations.nlp import NLP
+    from mps_opt.formulations.scp import SCP
+    from mps_opt.formulations.two_step import TwoStep
+
+    sc, hist, props = scene(K, 16, seed=1)
+    two = TwoStep().refine(hist, props, np.random.default_rng(0))
+    form = SCP() if kind == "scp" else NLP()
+    t = time.perf_counter()
+    out = form.refine(hist, props, np.random.default_rng(0))
+    total = time.perf_counter() - t
+
+    def overlaps(ref):
+        n = []
+        for k in range(K):
+            tr = ref.trajectory[k]
+            h = headings_from_velocity(tr[..., 2:], hist.current_heading[k], 0.5)
+            n.append(count_overlaps(tr[..., :2], h, hist.length, hist.width))
+        return n
+
+    def fo_fc(ref):
+        j = ref.chosen
+        k = np.arange(K)
+        return (ref.factor_energies["obstacle"][k, j] + ref.factor_energies["collision"][k, j])
+
+    its = [i["iterations"] for i in form.last_info]
+    secs = [i["seconds"] for i in form.last_info]
+    print(f"{kind} on the real scene: N={hist.num_agents}, K={K} rollouts, J=16 lane_graph "
+          f"candidates, F=80, M=1; total {total:.2f} s ({out.seconds})")
+    print("per candidate: iterations", its, "mean", np.mean(its), "| seconds", np.round(secs, 2),
+          "mean", round(float(np.mean(secs)), 2))
+    print("statuses", out.status_counts, "fallbacks", out.fallbacks)
+    print("overlapping (pair, step) boxes two_step", overlaps(two), "->", kind, overlaps(out))
+    print("f_O + f_C of the chosen candidate two_step", np.round(fo_fc(two), 2), "->",
+          np.round(fo_fc(out), 2))
+
+
+if __name__ == "__main__":
+    what = sys.argv[1] if len(sys.argv) > 1 else "smoothing"
+    K = int(sys.argv[2]) if len(sys.argv) > 2 else 4
+    smoothing() if what == "smoothing" else joint(what, K)

@@ -1,0 +1,157 @@
+"""constrained_qp: every QP/NLP backend gives the same constrained optimum, the limits
+hold, and the formulation keeps a car on the road where two_step lets it cross."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mps_opt.factors.graph import prepare
+from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
+from mps_opt.formulations.constrained_qp import (ConstrainedQP, ConstrainedQPConfig,
+                                                 trajectory_limits)
+from mps_opt.formulations.two_step import TwoStep
+from mps_opt.lowering import smoothing_energy, smoothing_solution_dense
+from mps_opt.solvers import registry
+
+from .conftest import backend_params, random_smoothing, real_smoothing, relative_deviation
+from .scenes import line, make_scene, proposals_from
+
+TOL = 1e-4
+VIOLATION = 1e-5
+# per-backend (relative deviation, largest violation): SCS (first-order, conic) reports
+# "optimal_inaccurate" here at its default iteration cap and misses by centimetres
+LOOSE = {"scs": (5e-2, 0.1)}
+
+
+def _limits_problem(seed=3, B=6, F=25):
+    pr = random_smoothing(B, F, seed=seed)
+    vmax = np.array([5.0, np.inf, 4.0, 8.0, 3.0, 6.0])[:B]
+    amax = np.array([3.0, 4.0, np.inf, 4.0, 3.0, 5.0])[:B]
+    normal = np.zeros((B, F, 2)); normal[..., 1] = 1.0
+    # a line 15 m below the start: room to stop at these limits, so the QP is feasible
+    point = np.zeros((B, F, 2)); point[..., 1] = pr.current[:, None, 1] - 15.0
+    on = np.zeros((B, F), bool); on[2:5, 8:] = True
+    clear = np.full(B, 0.2)
+    lim = dict(speed_max=vmax, accel_max=amax, road_normal=normal, road_point=point,
+               road_on=on, road_clearance=clear)
+    return pr, lim
+
+
+def _reference(pr, lim):
+    qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
+    return registry.get_backend("clarabel").solve(qp).solution
+
+
+@pytest.mark.parametrize("name,opts", backend_params())
+def test_backends_agree_and_limits_hold(name, opts):
+    pr, lim = _limits_problem()
+    unconstrained = smoothing_solution_dense(pr)
+    v0 = violations(unconstrained, pr.current, dt=0.1, **lim)
+    assert max(v.max() for v in v0.values()) > 0.5  # the limits do bind
+    qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
+    res = registry.get_backend(name, **opts).solve(qp)
+    assert res.status.ok
+    tol, viol = LOOSE.get(str(opts.get("solver", "")).lower(), (TOL, VIOLATION))
+    v = violations(res.solution, pr.current, dt=0.1, **lim)
+    assert max(x.max() for x in v.values()) < viol
+    assert relative_deviation(res.solution, _reference(pr, lim), pr.current) < tol
+    # the constrained energy is at least the unconstrained one (it is a restriction)
+    e = smoothing_energy(res.solution, pr.anchors, pr.goals, pr.current, pr.weights)
+    e0 = smoothing_energy(unconstrained, pr.anchors, pr.goals, pr.current, pr.weights)
+    assert (e >= e0 - 1e-6 - (viol if viol > VIOLATION else 0.0) * e0).all()
+
+
+def test_speed_rows_imply_the_circle_bound():
+    pr, lim = _limits_problem()
+    res = registry.get_backend("clarabel").solve(
+        constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim))
+    p = np.concatenate([pr.current[:, None, :2], res.solution[..., :2]], 1)
+    fd = np.diff(p, axis=1) / 0.1  # finite-difference velocities
+    speed = np.hypot(fd[..., 0], fd[..., 1])
+    speed0 = np.hypot(pr.current[:, 2], pr.current[:, 3])
+    for b in range(len(speed)):
+        if np.isfinite(lim["speed_max"][b]) and speed0[b] <= lim["speed_max"][b]:
+            assert speed[b].max() <= lim["speed_max"][b] + 1e-6
+        dv = np.diff(np.concatenate([pr.current[b, None, 2:], fd[b]]), axis=0)
+        if np.isfinite(lim["accel_max"][b]):
+            assert (np.hypot(*dv.T) / 0.1).max() <= lim["accel_max"][b] + 1e-4
+
+
+def test_unlimited_rows_reproduce_closed_form():
+    pr = real_smoothing(F=30)
+    B, F = len(pr.current), 30
+    inf = np.full(B, np.inf)
+    qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, inf, inf,
+                                  np.zeros((B, F, 2)), np.zeros((B, F, 2)),
+                                  np.zeros((B, F), bool), np.zeros(B))
+    res = registry.get_backend("osqp").solve(qp)
+    cf = registry.get_backend("closed_form", dtype="float64").solve(pr).solution
+    assert relative_deviation(res.solution, cf, pr.current) < TOL
+
+
+def _road_scene(F=30):
+    # road edge along y = -2 (road on its left, y > -2); the car drifts across it
+    edge = np.array([[-50.0, -2.0], [150.0, -2.0]])
+    sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0]], road_edges=[edge])
+    drift = np.stack([line([0, 0], [10.0, -2.0 - 0.5 * j], F) for j in range(3)])[:, None]
+    return sc, hist, proposals_from(drift)
+
+
+def test_formulation_keeps_car_on_road_unlike_two_step():
+    sc, hist, props = _road_scene()
+    rng = np.random.default_rng(0)
+    two = TwoStep().refine(hist, props, np.random.default_rng(0))
+    cq = ConstrainedQP(ConstrainedQPConfig(temperature=0.0)).refine(hist, props, rng)
+    # two_step follows the anchors across the edge; constrained_qp keeps the box inside
+    assert two.trajectory[0, 0, :, 1].min() < -3.0
+    y = cq.trajectory[0, 0, :, 1]
+    assert y.min() >= -2.0 + 1.0 + 0.2 - 1e-4  # edge + half width + margin
+    assert cq.fallbacks == 0 and cq.status_counts.get("optimal", 0) >= 1
+    assert np.isfinite(cq.energies).all()
+    # steps whose box (half width 1 m, heading ~ +x) crosses the edge
+    assert (two.trajectory[0, 0, :, 1] - 1.0 < -2.0).sum() > 5
+    assert (y - 1.0 < -2.0).sum() == 0
+
+
+def test_formulation_backends_agree_on_road_scene():
+    sc, hist, props = _road_scene()
+    out = {}
+    for name, opts in (("osqp", {}), ("clarabel", {}), ("ipopt", {}), ("cvxpy", {})):
+        cfg = ConstrainedQPConfig(temperature=0.0, solver=name, screen=False)
+        scfg = registry.config_class(name)(name=name, **opts)
+        out[name] = ConstrainedQP(cfg, scfg).refine(hist, props, np.random.default_rng(0))
+    ref = out["clarabel"].trajectory
+    cur = hist.current_state[0]
+    for name, r in out.items():
+        assert relative_deviation(r.trajectory[0], ref[0], cur) < TOL, name
+        np.testing.assert_allclose(r.energies, out["clarabel"].energies, rtol=1e-4)
+
+
+def test_real_scene_limits_hold():
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.proposals.constant_velocity import ConstantVelocityProposal
+    from mps_opt.scene import initial_history
+
+    from .conftest import REAL
+
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 1)
+    rng = np.random.default_rng(1)
+    props = ConstantVelocityProposal(speed_noise=2.0, heading_noise=0.15).propose(hist, 40, 4, rng)
+    cfg = ConstrainedQPConfig(temperature=0.0)
+    form = ConstrainedQP(cfg)
+    ref = form.refine(hist, props, np.random.default_rng(2))
+    assert ref.fallbacks == 0
+    assert form.last_qp_count > 0  # some limits bind on the real scene
+    # every trajectory of the chosen candidate satisfies its rows
+    batch = prepare(hist, props, 0.1)
+    lim = trajectory_limits(cfg, batch, hist, sc)
+    j = ref.chosen[0]
+    world = ref.trajectory[0].copy()
+    world[..., :2] -= batch.origin
+    v = violations(world, batch.current[0], lim["speed_max"][0, j], lim["accel_max"][0, j],
+                   lim["road_normal"][0, j], lim["road_point"][0, j], lim["road_on"][0, j],
+                   lim["road_clearance"][0, j], 0.1)
+    assert max(x.max() for x in v.values()) < 1e-4

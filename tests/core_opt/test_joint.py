@@ -1,0 +1,248 @@
+"""scp and nlp on hand-made scenes: they lower the f_O + f_C energy and the number of
+overlapping boxes compared with two_step; failures are statuses with the two_step
+fallback; the CasADi objective mirrors the numpy factor definitions."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.factors.graph import prepare
+from mps_opt.formulations._boxes import count_overlaps, separation
+from mps_opt.formulations.base import FactorWeightsConfig, FieldConfig
+from mps_opt.formulations.constrained_qp import ConstrainedQP, ConstrainedQPConfig, LimitsConfig, TypeLimits
+from mps_opt.formulations.nlp import NLP, NLPConfig, candidate_nlp
+from mps_opt.formulations.scp import SCP, SCPConfig
+from mps_opt.formulations.two_step import TwoStep, TwoStepConfig
+from mps_opt.problems import SolveResult, SolveStatus
+from mps_opt.solvers._ipopt_nlp import nlp_energies
+
+from .scenes import line, make_scene, proposals_from
+
+F = 30
+
+
+def _collision_scene():
+    # two cars head-on, 0.5 m lateral offset: the anchors run through each other
+    sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0], [40.0, 0.5, -10.0, 0.0]])
+    anchors = np.stack([line([0, 0], [10, 0], F), line([40, 0.5], [-10, 0], F)])[None]
+    return sc, hist, proposals_from(anchors)
+
+
+def _road_scene():
+    # a car whose anchors drift over a road edge along y = -2 (road on the left, y > -2)
+    edge = np.array([[-50.0, -2.0], [150.0, -2.0]])
+    sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0]], road_edges=[edge])
+    anchors = line([0, 0], [10.0, -0.8], F)[None, None]
+    return sc, hist, proposals_from(anchors)
+
+
+def _overlaps(ref, hist):
+    tr = ref.trajectory[0]
+    h = headings_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
+    return count_overlaps(tr[..., :2], h, hist.length, hist.width)
+
+
+def _offroad_steps(ref):
+    return int((ref.trajectory[0, 0, :, 1] - 1.0 < -2.0).sum())  # half width 1 m
+
+
+def _of(ref):
+    j = ref.chosen[0]
+    return ref.factor_energies["obstacle"][0, j] + ref.factor_energies["collision"][0, j]
+
+
+# the paper's weights prefer a near miss over swerving in this scene (f_C <= 1 per pair
+# and step); a heavier collision weight makes separation the lower-energy answer
+W = FactorWeightsConfig(collision=20.0, obstacle=20.0)
+
+
+def _two(weights=W):
+    return TwoStep(TwoStepConfig(temperature=0.0, weights=weights))
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SCP(SCPConfig(temperature=0.0, weights=W)),
+    lambda: NLP(NLPConfig(temperature=0.0, weights=W)),
+], ids=["scp", "nlp"])
+def test_collision_course(make):
+    sc, hist, props = _collision_scene()
+    two = _two().refine(hist, props, np.random.default_rng(0))
+    form = make()
+    out = form.refine(hist, props, np.random.default_rng(0))
+    assert _overlaps(two, hist) > 0
+    assert _overlaps(out, hist) < _overlaps(two, hist)
+    assert _of(out) < _of(two)
+    assert out.fallbacks == 0 and sum(out.status_counts.values()) == 1
+
+
+def test_scp_removes_every_overlap_and_keeps_paper_weights_working():
+    sc, hist, props = _collision_scene()
+    two = _two(FactorWeightsConfig()).refine(hist, props, np.random.default_rng(0))
+    form = SCP(SCPConfig(temperature=0.0))
+    out = form.refine(hist, props, np.random.default_rng(0))
+    assert _overlaps(out, hist) == 0 < _overlaps(two, hist)
+    assert _of(out) < _of(two)
+    info = form.last_info[0]
+    assert info["status"] == "optimal" and info["iterations"] <= 10
+    assert info["violation"] < 1e-3 < info["violation_start"]
+
+
+@pytest.mark.parametrize("make", [
+    lambda: SCP(SCPConfig(temperature=0.0, weights=W)),
+    lambda: NLP(NLPConfig(temperature=0.0, weights=W)),
+], ids=["scp", "nlp"])
+def test_road_edge_crossing(make):
+    sc, hist, props = _road_scene()
+    two = _two().refine(hist, props, np.random.default_rng(0))
+    out = make().refine(hist, props, np.random.default_rng(0))
+    assert _offroad_steps(two) > 5
+    assert _offroad_steps(out) < _offroad_steps(two)
+    assert _of(out) < _of(two)
+
+
+def test_scp_keeps_box_on_road():
+    sc, hist, props = _road_scene()
+    out = SCP(SCPConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    assert _offroad_steps(out) == 0
+
+
+def test_only_the_best_m_candidates_are_refined_and_selectable():
+    sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0], [40.0, 0.5, -10.0, 0.0]])
+    a = [np.stack([line([0, 0], [10, 0.3 * j], F), line([40, 0.5], [-10, 0], F)]) for j in range(4)]
+    props = proposals_from(np.stack(a))
+    out = SCP(SCPConfig(temperature=1.0, refine_top=2)).refine(hist, props, np.random.default_rng(3))
+    assert np.isfinite(out.energies).sum() == 2
+    assert np.isfinite(out.energies[0, out.chosen[0]])
+
+
+class _Failing:
+    """A QP backend whose every solve fails numerically."""
+
+    name = "failing"
+    from mps_opt.problems import ProblemClass as _PC
+
+    problem_classes = frozenset({_PC.QP, _PC.LEAST_SQUARES})
+
+    def solve(self, problem, **kw):
+        n = problem.num_variables
+        batch = problem.batch_shape
+        return SolveResult(np.full(batch + (n,), np.nan), SolveStatus.NUMERICAL_ERROR, 0, 0.0,
+                           "failing", statuses=np.full(batch, SolveStatus.NUMERICAL_ERROR,
+                                                       dtype=object) if batch else None)
+
+
+def test_scp_failing_backend_falls_back_to_two_step():
+    sc, hist, props = _collision_scene()
+    form = SCP(SCPConfig(temperature=0.0))
+    form.backend = _Failing()
+    out = form.refine(hist, props, np.random.default_rng(0))
+    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    assert out.status_counts == {"numerical_error": 1}
+    assert out.fallbacks == 1
+    np.testing.assert_allclose(out.trajectory, two.trajectory, atol=1e-4)
+
+
+def test_nlp_iteration_cap_is_a_status_never_an_exception():
+    sc, hist, props = _collision_scene()
+    from mps_opt.solvers.registry import get_backend
+
+    form = NLP(NLPConfig(temperature=0.0, weights=W), get_backend("ipopt", max_iter=1).config)
+    out = form.refine(hist, props, np.random.default_rng(0))
+    assert set(out.status_counts) <= {"max_iterations", "optimal"}
+    assert np.isfinite(out.trajectory).all()
+
+
+def test_nlp_non_finite_data_is_invalid_input():
+    sc, hist, props = _collision_scene()
+    form = NLP(NLPConfig(temperature=0.0))
+    batch = prepare(hist, props, 0.1)
+    X0 = form.two_step.smooth(batch).solution[0, 0].astype(np.float64)
+    nlp = candidate_nlp(form.config, batch, sc, form.two_step.scorer, X0, 0, 0)
+    bad = dataclasses.replace(nlp, initial=np.where(np.arange(F)[None, :, None] == 3, np.nan,
+                                                    nlp.initial))
+    res = form.backend.solve(bad)
+    assert res.status == SolveStatus.INVALID_INPUT
+
+
+def test_constrained_qp_infeasible_is_a_status_with_fallback():
+    # a car at 10 m/s, 3 m from an edge across its path, may brake at 0.5 m/s^2 only
+    edge = np.array([[3.0 + 2.25, -50.0], [3.0 + 2.25, 50.0]])  # road on the left: x < 5.25
+    sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0]], road_edges=[edge])
+    props = proposals_from(line([0, 0], [10, 0], F)[None, None])
+    cfg = ConstrainedQPConfig(temperature=0.0, limits=LimitsConfig(
+        acceleration=TypeLimits(vehicle=0.5)))
+    out = ConstrainedQP(cfg).refine(hist, props, np.random.default_rng(0))
+    assert out.fallbacks == 1
+    assert "infeasible" in out.status_counts or any(
+        k in out.status_counts for k in ("max_iterations", "numerical_error"))
+    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    np.testing.assert_allclose(out.trajectory, two.trajectory, atol=1e-3)
+
+
+def test_casadi_objective_mirrors_numpy_factors():
+    # three cars close together near an edge; exact max in CasADi vs mps_opt.factors
+    edge = np.array([[-50.0, -2.5], [150.0, -2.5]])
+    sc, hist = make_scene([[0.0, 0.0, 8.0, 0.0], [5.0, 1.5, 6.0, 0.5], [12.0, -1.0, 3.0, 0.0]],
+                          road_edges=[edge])
+    anchors = np.stack([line([0, 0], [8, 0], F), line([5, 1.5], [6, -0.5], F),
+                        line([12, -1], [3, 0.2], F)])[None]
+    props = proposals_from(anchors)
+    cfg = NLPConfig(field=FieldConfig(cutoff=12.0), pair_buffer=50.0)
+    form = NLP(cfg)
+    batch = prepare(hist, props, 0.1)
+    X0 = form.two_step.smooth(batch).solution[0, 0].astype(np.float64)
+    X = X0 + np.random.default_rng(0).normal(scale=0.3, size=X0.shape)
+    # built at X itself, so the road-edge points are the scorer's (nearby points of X's
+    # grid cells) and the headings are X's
+    nlp = candidate_nlp(cfg, batch, sc, form.two_step.scorer, X, 0, 0)
+    ours = nlp_energies(nlp, X, smooth=False)
+    totals, _ = form.two_step.scorer.energies(X[None, None], batch, sc)
+    smooth = sum(totals[k][0, 0] for k in ("motion", "goal", "linear_motion", "velocity_change"))
+    assert ours["smooth"] == pytest.approx(smooth, rel=1e-4)
+    assert ours["collision"] == pytest.approx(totals["collision"][0, 0], rel=1e-3, abs=1e-4)
+    assert totals["obstacle"][0, 0] > 0.1
+    assert ours["obstacle"] == pytest.approx(totals["obstacle"][0, 0], rel=1e-3, abs=1e-4)
+    # the smooth maximum is a lower bound within tau * log(points)
+    soft = nlp_energies(nlp, X, smooth=True)
+    assert soft["collision"] <= ours["collision"] + 1e-9
+    assert soft["collision"] >= ours["collision"] * 0.5
+
+
+def test_separation_matches_hand_cases():
+    # two axis-aligned 4x2 boxes 5 m apart along x: 1 m gap; overlapping by 1 m
+    sep, axis = separation(np.array([5.0, 0]), np.zeros(2), 0.0, 0.0, 4.0, 2.0, 4.0, 2.0)
+    assert sep == pytest.approx(1.0) and np.allclose(axis, [1, 0])
+    sep, _ = separation(np.array([3.0, 0]), np.zeros(2), 0.0, 0.0, 4.0, 2.0, 4.0, 2.0)
+    assert sep == pytest.approx(-1.0)
+    # rotated 90 degrees: the other box is 2 wide along x now
+    sep, _ = separation(np.array([3.5, 0]), np.zeros(2), np.pi / 2, 0.0, 4.0, 2.0, 4.0, 2.0)
+    assert sep == pytest.approx(0.5)
+
+
+def test_scp_real_scene_leaves_only_logged_overlaps():
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.formulations._boxes import overlapping_pairs
+    from mps_opt.formulations._joint import overlapping_now
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+    from mps_opt.scene import initial_history
+
+    from .conftest import REAL
+
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 1)
+    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    form = SCP(SCPConfig(temperature=0.0))
+    out = form.refine(hist, props, np.random.default_rng(0))
+    assert out.fallbacks == 0 and form.last_info[0]["iterations"] <= 15
+    tr = out.trajectory[0]
+    h = headings_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
+    i, j, t, _ = overlapping_pairs(tr[..., :2], h, hist.length, hist.width)
+    logged = overlapping_now(prepare(hist, props, 0.1), 0)
+    assert all((a, b) in logged for a, b in zip(i.tolist(), j.tolist()))
+    assert len(i) < _overlaps(two, hist)
