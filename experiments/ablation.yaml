@@ -1,0 +1,79 @@
+# The ablation of trajectory refinement (the MPS paper's Table "MTR+RAND vs MPS", extended
+# to the toolkit's formulations and solver backends), over all real scenarios available.
+#
+#   mps-opt sweep experiments/ablation.yaml --out runs/ablation [--executor ray --workers W]
+#
+# Rows: per proposal model, no refinement (one candidate uniformly at random, the paper's
+# "+RAND" row) and every refining formulation; formulations that several backends solve
+# appear once per backend (same optimum to solver tolerance, different cost).
+# Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
+# every 10 steps (1 Hz). ${shared} is $MPS_OPT_SHARED or ../shared beside the repository.
+# To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
+name: ablation
+scenarios:
+  - ${shared}/data/womd/tfrecord
+  - ${shared}/data/womd/json
+metrics_config: "2024"   # the leaderboard the paper reports
+base:
+  sim:
+    rollouts: 32
+    candidates: 60
+    horizon: 80
+    steps: 80
+    replan_every: 10
+    seed: 0
+    ego_policy: joint
+cells:
+  # --- lane-graph proposals (the strongest model without training) ---
+  - name: no_refinement-lane_graph
+    formulation: no_refinement
+    proposal: lane_graph
+    set: {formulation.score: false}   # the draw is uniform; energies are not needed
+  - name: two_step-closed_form-lane_graph
+    formulation: two_step
+    solver: closed_form
+    proposal: lane_graph
+  - name: two_step-gauss_newton-lane_graph
+    formulation: two_step
+    solver: gauss_newton
+    proposal: lane_graph
+  - name: constrained_qp-osqp-lane_graph
+    formulation: constrained_qp
+    solver: osqp
+    proposal: lane_graph
+  - name: constrained_qp-clarabel-lane_graph
+    formulation: constrained_qp
+    solver: clarabel
+    proposal: lane_graph
+  - name: scp-lane_graph
+    formulation: scp
+    proposal: lane_graph
+  - name: nlp-ipopt-lane_graph
+    formulation: nlp
+    solver: ipopt
+    proposal: lane_graph
+  # --- noisy constant-velocity proposals (a weak, unimodal-ish model) ---
+  - name: no_refinement-constant_velocity
+    formulation: no_refinement
+    proposal: constant_velocity
+    set: {formulation.score: false, proposal.options.speed_noise: 1.0,
+          proposal.options.heading_noise: 0.1}
+  - name: two_step-closed_form-constant_velocity
+    formulation: two_step
+    solver: closed_form
+    proposal: constant_velocity
+    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
+  - name: constrained_qp-osqp-constant_velocity
+    formulation: constrained_qp
+    solver: osqp
+    proposal: constant_velocity
+    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
+  - name: scp-constant_velocity
+    formulation: scp
+    proposal: constant_velocity
+    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
+  - name: nlp-ipopt-constant_velocity
+    formulation: nlp
+    solver: ipopt
+    proposal: constant_velocity
+    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
