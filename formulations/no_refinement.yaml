@@ -1,5 +1,5 @@
 # The "MTR+RAND" ablation: one of the J candidates uniformly at random per rollout, used
-# as proposed (velocities by finite differences). Energies are still reported.
+# as proposed (velocities by finite differences).
 name: no_refinement
 solver: closed_form   # unused (nothing is solved); kept so every preset names a solver
 dt: 0.1
@@ -19,4 +19,4 @@ field:
   obstacle_neighbors: 8
   grid_cell: 1.0
   min_speed: 0.5
-score: true           # compute the scoring energies (false: skip, faster)
+score: false          # the uniform draw needs no energies; true computes them (diagnostics)

@@ -90,7 +90,7 @@ def test_two_step_avoids_a_colliding_candidate(real_history):
 def test_no_refinement_uses_the_anchors(real_history):
     K, N = real_history.num_rollouts, real_history.num_agents
     p = proposals(real_history, np.random.default_rng(6))
-    f = load_formulation("no_refinement")
+    f = load_formulation("no_refinement", overrides={"score": True})
     r = f.refine(real_history, p, np.random.default_rng(7))
     check_refinement(r, K, N)
     k = np.arange(K)
@@ -104,6 +104,10 @@ def test_no_refinement_uses_the_anchors(real_history):
     assert (r2.chosen == r.chosen).all()
     expected = np.random.default_rng(7).integers(0, J, size=K)
     assert (r.chosen == expected).all()
+    # the preset skips the scoring (the draw does not use it) and draws the same
+    r3 = load_formulation("no_refinement").refine(real_history, p, np.random.default_rng(7))
+    assert (r3.chosen == r.chosen).all() and r3.factor_energies["collision"].sum() == 0
+    np.testing.assert_array_equal(r3.trajectory, r.trajectory)
 
 
 @pytest.mark.parametrize("name", ["two_step", "no_refinement"])
