@@ -19,7 +19,7 @@ from mps_opt.errors import MpsOptError
 # Subcommand modules, in help order. A module that fails to import (e.g. a missing
 # optional dependency) only disables its own subcommand.
 COMMANDS = ("inspect", "simulate", "evaluate", "sweep", "render", "convert")
-BENCH_COMMANDS = ("bench_solvers", "bench_metrics", "bench_proposals")
+BENCH_COMMANDS = ("bench_solvers", "bench_metrics", "bench_proposals", "bench_simulate")
 
 
 def build_parser() -> argparse.ArgumentParser:

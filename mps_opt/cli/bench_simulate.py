@@ -1,0 +1,67 @@
+"""``mps-opt bench simulate``: wall time of full closed-loop runs against scene size."""
+
+from __future__ import annotations
+
+import json
+import time
+
+
+def register(sub) -> None:
+    p = sub.add_parser("simulate", help="time full MPS runs per scenario (agents vs seconds)")
+    p.add_argument("paths", nargs="*", metavar="PATH",
+                   help="scenario files/directories (default: the bundled scenario)")
+    p.add_argument("--formulation", default="two_step")
+    p.add_argument("--solver")
+    p.add_argument("--proposal", default="lane_graph")
+    p.add_argument("--rollouts", type=int, default=32)
+    p.add_argument("--candidates", type=int, default=60)
+    p.add_argument("--replan-every", type=int, default=10)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", action="store_true", help="one JSON object per scenario")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from mps_opt.data.loading import BUNDLED_SCENARIO, iter_scenarios, scenario_files
+    from mps_opt.presets import parse_overrides
+    from mps_opt.sim.config import resolve_run_config
+    from mps_opt.sim.loop import Simulator
+
+    config = resolve_run_config(
+        formulation=args.formulation, solver=args.solver, proposal=args.proposal,
+        sim={"rollouts": args.rollouts, "candidates": args.candidates,
+             "replan_every": args.replan_every},
+        overrides=parse_overrides(args.overrides))
+    sim = Simulator(config)
+    rows = []
+    for f in scenario_files(args.paths or [str(BUNDLED_SCENARIO)]):
+        for scenario in iter_scenarios(f):
+            t0, c0 = time.perf_counter(), time.process_time()
+            _, stats = sim.run(scenario)
+            row = {"scenario_id": scenario.scenario_id, "agents": stats.num_agents,
+                   "seconds": round(time.perf_counter() - t0, 3),
+                   "cpu_seconds": round(time.process_time() - c0, 3),
+                   "proposal_seconds": round(stats.seconds["proposal"], 3),
+                   "refine_seconds": round(stats.seconds["refine"], 3),
+                   "formulation": config.formulation["name"], "solver": config.solver["name"],
+                   "rollouts": config.sim.rollouts, "candidates": config.sim.candidates,
+                   "fallbacks": stats.fallbacks}
+            rows.append(row)
+            if args.json:
+                print(json.dumps(row), flush=True)
+    if not args.json:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"mps-opt bench simulate: {config.formulation['name']} + "
+                            f"{config.solver['name']}, {config.proposal.name}, "
+                            f"K={config.sim.rollouts} J={config.sim.candidates} "
+                            f"R={config.sim.replan_every}")
+        for col in ("scenario", "agents", "seconds", "cpu s", "proposal s", "refine s"):
+            table.add_column(col, justify="right")
+        for r in sorted(rows, key=lambda r: r["agents"]):
+            table.add_row(r["scenario_id"], str(r["agents"]), f"{r['seconds']:.2f}",
+                          f"{r['cpu_seconds']:.2f}", f"{r['proposal_seconds']:.2f}",
+                          f"{r['refine_seconds']:.2f}")
+        Console().print(table)
+    return 0
