@@ -3,7 +3,8 @@
 # softmin. Only trajectories whose unconstrained optimum violates a limit are solved as
 # QPs (the others are already optimal).
 name: constrained_qp
-solver: clarabel     # interior point: 6x faster than OSQP here at the accuracy the agreement tests need
+solver: clarabel     # interior point: 6x faster than OSQP here at the accuracy the agreement tests need;
+                     # batched_ipm agrees (< 3e-5 relative) at about the same speed (bench_core_opt.py constrained)
 dt: 0.1
 temperature: 1.0
 weights:
@@ -41,4 +42,6 @@ road_edge:
   agent_types: [vehicle]
   grid_cell: 1.0
 screen: true         # QP only where the unconstrained optimum violates a limit
+screen_families: true  # first only the violated row families (exact: re-solved with every row
+                       # where a dropped family binds)
 tolerance: 1.0e-6

@@ -35,6 +35,8 @@ trust_max: 3.0
 max_iterations: 15     # QPs per candidate
 heading_rounds: 3      # SCP rounds with box headings refreshed from the velocities
 time_limit: 10.0       # s per candidate
+qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
+                       # no gain measured on the shared 2-core machine)
 accept_ratio: 0.1
 tolerance: 0.01        # stop when the predicted decrease < tolerance * (1 + merit)
 qp_options:            # passed to the QP backend for the subproblems

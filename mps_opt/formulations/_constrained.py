@@ -166,3 +166,34 @@ def violations(states: np.ndarray, current: np.ndarray, speed_max: np.ndarray,
     rd_v = np.where(road_on, -gap, -np.inf).max(1)
     return {k: np.maximum(x, 0.0) for k, x in
             (("speed", sp_v), ("acceleration", ac_v), ("road_edge", rd_v))}
+
+
+FAMILIES = ("speed", "acceleration", "road_edge")  # row blocks of constraint_pattern, in order
+
+
+def family_rows(horizon: int, sides: int, families) -> np.ndarray:
+    """Row indices of the given families (names of ``FAMILIES``) in the pattern."""
+    F, S = horizon, sides
+    spans = {"speed": (0, F * S), "acceleration": (F * S, 2 * F * S),
+             "road_edge": (2 * F * S, 2 * F * S + F)}
+    rows = [np.arange(*spans[f]) for f in FAMILIES if f in families]
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
+def select_rows(qp: QuadraticProgram, rows: np.ndarray) -> QuadraticProgram:
+    """The QP with only the constraint ``rows`` (per-item A values carried along).
+
+    A relaxation of ``qp``: its optimum is ``qp``'s whenever it satisfies the dropped
+    rows (convex problem), which the caller checks."""
+    import dataclasses
+
+    tracer = qp.A.copy()
+    tracer.data = np.arange(qp.A.nnz, dtype=float)
+    sub = tracer[rows].tocsc()
+    sub.sort_indices()
+    src = sub.data.astype(np.int64)
+    A = qp.A[rows].tocsc()
+    A.sort_indices()
+    Av = None if qp.A_values is None else np.ascontiguousarray(np.asarray(qp.A_values)[..., src])
+    return dataclasses.replace(qp, A=A, A_values=Av, l=np.ascontiguousarray(qp.l[..., rows]),
+                               u=np.ascontiguousarray(qp.u[..., rows]))

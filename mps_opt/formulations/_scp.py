@@ -35,6 +35,7 @@ failed keeps the smoothed (two_step) states and reports the backend's status.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 
@@ -70,6 +71,7 @@ class SCPSettings:
     disc_speed: float = 2.0  # m/s: slower agent-steps are checked as discs
     road_cap: float = 3.0  # m: deeper off-road is not pulled back (a far off-road
     # proposal is more likely a car park than a road-keeping error)
+    qp_threads: int = 1  # component QPs of an iteration solved concurrently
 
 
 @dataclass(frozen=True)
@@ -256,6 +258,23 @@ def _components(N: int, pairs, road) -> list[np.ndarray]:
     return [np.flatnonzero(label == c) for c in np.unique(label[label >= 0])]
 
 
+@functools.lru_cache(maxsize=8)
+def _smoothing_matrices(F: int, weights: SmoothingWeights):
+    """smoothing_qp_matrices, once per horizon and weights (built for every QP before)."""
+    return smoothing_qp_matrices(F, weights)
+
+
+@functools.lru_cache(maxsize=256)
+def _joint_hessian(F: int, weights: SmoothingWeights, na: int, ns: int, slack_weight: float):
+    """The QP Hessian of na agents and ns slacks (block diagonal), cached by shape: the
+    sparse assembly cost more than many of the solves."""
+    P1 = _smoothing_matrices(F, weights)[0]
+    P = sp.block_diag([sp.kron(sp.eye(na), P1, format="csc"),
+                       slack_weight * sp.eye(ns, format="csc")], format="csc")
+    P.sort_indices()
+    return P
+
+
 def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings,
                   radius: float, agents: np.ndarray, pairs, road, slack_weight: float):
     """The convexified QP of one component (agents [na]); variables: their states
@@ -269,13 +288,12 @@ def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSet
     slot = np.full(N, -1)
     slot[agents] = np.arange(na)
     nv = 4 * F
-    P1, J, w = smoothing_qp_matrices(F, weights)
+    P1, J, w = _smoothing_matrices(F, weights)
     m, mr = len(pi), len(ri)
     ns = m + mr
     # a small quadratic on the slacks keeps ADMM well conditioned (the merit and the
     # model stay the exact L1 penalty)
-    P = sp.block_diag([sp.kron(sp.eye(na), P1, format="csc"),
-                       slack_weight * sp.eye(ns, format="csc")], format="csc")
+    P = _joint_hessian(F, weights, na, ns, slack_weight)
     b = smoothing_rhs(scene.anchors[agents], scene.goals[agents], scene.current[agents],
                       weights.dt)
     q = np.concatenate([smoothing_q(J, w, b).reshape(-1), np.full(ns, s.penalty)])
@@ -362,6 +380,21 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start)
 
 
+_POOLS: dict = {}
+
+
+def _solve_all(backend, qps, qp_options, threads: int):
+    """backend.solve of every QP (a thread pool of ``threads`` when > 1)."""
+    if threads <= 1 or len(qps) <= 1:
+        return [backend.solve(qp, **qp_options) for qp in qps]
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads)
+    return list(pool.map(lambda qp: backend.solve(qp, **qp_options), qps))
+
+
 def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iterations: int,
             time_limit: float):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
@@ -386,10 +419,12 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
         new = X.copy()
         slack_sum = 0.0
         failed = None
-        for agents in comps:
-            qp = _component_qp(X, scene, weights, s, radius, agents, pairs, road,
-                               s.slack_quadratic)
-            res = backend.solve(qp, **qp_options)
+        qps = [_component_qp(X, scene, weights, s, radius, agents, pairs, road,
+                             s.slack_quadratic) for agents in comps]
+        # the components are independent QPs: solved concurrently (the backends release
+        # the GIL), read in order with the same stop-at-the-first-failure rule
+        results = _solve_all(backend, qps, qp_options, s.qp_threads)
+        for agents, qp, res in zip(comps, qps, results):
             x = np.asarray(res.solution).reshape(-1)
             if not res.status.ok or not np.isfinite(x).all():
                 failed = res.status if not res.status.ok else SolveStatus.NUMERICAL_ERROR

@@ -10,8 +10,13 @@ margin).
 The QP of a trajectory whose unconstrained optimum (the closed form) already satisfies
 every row *is* solved by that optimum (convex problem, no active constraint), so only the
 trajectories that violate a row go to the QP backend (``screen: false`` sends every one,
-for agreement tests). A failed QP keeps the unconstrained optimum (the two_step answer for
-that trajectory) and counts as a fallback; its status is reported.
+for agreement tests). With ``screen_families`` (default) a trajectory's QP first gets only
+the row families (speed / acceleration / road edge) of the most common violated set
+(mostly acceleration only: 640 of 1360 rows); where a dropped family binds at that
+optimum the QP is solved again with every row (exact, see ``_solve_screened``). A failed
+QP keeps the unconstrained optimum (the two_step answer for that trajectory) and counts as
+a fallback; its status is reported. ``solver: batched_ipm`` solves every QP of the call
+in one batched interior point (same answers, about clarabel's speed on this machine).
 """
 
 from __future__ import annotations
@@ -24,7 +29,8 @@ from pydantic import Field
 
 from mps_opt.data.types import ObjectType
 from mps_opt.factors.graph import CandidateBatch, prepare
-from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
+from mps_opt.formulations._constrained import (FAMILIES, constrained_smoothing_qp, family_rows,
+                                               select_rows, violations)
 from mps_opt.formulations._road_edges import road_edge_grid
 from mps_opt.formulations.base import FormulationConfig, Refinement, _Strict
 from mps_opt.formulations.selection import softmin_draw
@@ -84,6 +90,9 @@ class ConstrainedQPConfig(FormulationConfig):
     limits: LimitsConfig = LimitsConfig()
     road_edge: RoadEdgeConstraintConfig = RoadEdgeConstraintConfig()
     screen: bool = True  # only trajectories whose unconstrained optimum violates a row
+    # and (with screen) first only the row families it violates, re-solved with every
+    # row where a dropped family binds (exact; see _solve_screened)
+    screen_families: bool = True
     tolerance: float = Field(1e-6, ge=0)  # violation (m, m/s) counted as a violation
 
 
@@ -153,6 +162,7 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     X0 = smoothed.reshape(-1, F, 4).astype(np.float64)
     c = flat(cur, (4,)).astype(np.float64)
     present = flat(np.broadcast_to(batch.present[:, None], (K, J, N)), ())
+    v = None
     if cfg.screen:
         v = violations(X0, c, dt=batch.dt, sides=cfg.limits.polygon_sides, **args)
         need = present & ((v["speed"] > cfg.tolerance) | (v["acceleration"] > cfg.tolerance)
@@ -169,16 +179,70 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
             np.asarray(batch.anchors, np.float64).reshape(-1, F, 2)[idx],
             np.asarray(batch.goals, np.float64).reshape(-1, 2)[idx], c[idx],
             batch_weights(cfg), sides=cfg.limits.polygon_sides, initial=X0[idx], **sub)
-        res = backend.solve(qp)
-        st = np.asarray(res.statuses).reshape(-1)
+        sol, st, iterations = _solve_screened(cfg, backend, qp, v, idx, c[idx], sub, batch.dt)
         good = np.array([SolveStatus(s).ok for s in st], bool)
-        sol = np.asarray(res.solution)
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
         fallbacks = int((~good).sum())
         counts.update(SolveStatus(s).value for s in st)
-        iterations = res.iterations
     return states.reshape(K, J, N, F, 4), counts, fallbacks, iterations, len(idx)
+
+
+def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub, dt):
+    """Solve the QPs of the trajectories ``idx`` -> (solution [B, F, 4], statuses [B],
+    iterations).
+
+    With ``screen_families`` the trajectories whose unconstrained optimum violates the
+    most common set of row families (speed, acceleration, road edge; on the real scene:
+    acceleration only, 640 of 1360 rows) are first solved with only those families; the
+    others, and every one whose relaxed optimum violates a dropped family (> tolerance),
+    are solved with every row. Exact: a relaxation's optimum that satisfies every row is
+    the optimum (convex QP)."""
+    F = qp.variable_shape[0]
+    S = cfg.limits.polygon_sides
+    if not (cfg.screen and cfg.screen_families) or v is None:
+        res = backend.solve(qp)
+        return np.asarray(res.solution), np.asarray(res.statuses).reshape(-1), res.iterations
+    B = len(idx)
+    fam = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
+    sol = np.zeros((B, F, 4))
+    st = np.empty(B, dtype=object)
+    iterations = 0
+    # one relaxed pass for the most common family set (each backend call has a fixed
+    # cost per iteration, so few calls), then one pass with every row for the rest
+    codes = fam @ (1 << np.arange(len(FAMILIES)))
+    values, counts = np.unique(codes, return_counts=True)
+    common = int(values[np.argmax(counts)])
+    first = np.flatnonzero(codes == common) if not fam[codes == common].all() else \
+        np.zeros(0, np.int64)
+    rest = np.setdiff1d(np.arange(B), first)
+    if len(first):
+        rows = family_rows(F, S, [f for i, f in enumerate(FAMILIES) if common >> i & 1])
+        res = backend.solve(select_rows(_take(qp, first), rows))
+        sol[first] = np.asarray(res.solution)
+        st[first] = list(np.asarray(res.statuses).reshape(-1))
+        iterations = res.iterations
+        vv = violations(sol[first], current[first], dt=dt, sides=S,
+                        **{k: a[first] for k, a in sub.items()})
+        bind = np.stack([vv[f] > cfg.tolerance for f in FAMILIES], 1).any(1)
+        rest = np.concatenate([rest, first[bind]])  # a dropped family binds
+    if len(rest):
+        res = backend.solve(_take(qp, rest))
+        sol[rest] = np.asarray(res.solution)
+        st[rest] = list(np.asarray(res.statuses).reshape(-1))
+        iterations = max(iterations, res.iterations)
+    return sol, st, iterations
+
+
+def _take(qp, rows):
+    """The QP of the items ``rows`` of a flat [B] batch."""
+    import dataclasses
+
+    cut = lambda a: None if a is None else np.asarray(a)[rows]  # noqa: E731
+    return dataclasses.replace(qp, q=qp.q[rows], l=qp.l[rows], u=qp.u[rows],
+                               A_values=cut(qp.A_values), initial=cut(qp.initial),
+                               offset=cut(qp.offset), constant=cut(qp.constant),
+                               valid=cut(qp.valid))
 
 
 def batch_weights(cfg: FormulationConfig):

@@ -38,6 +38,7 @@ class SCPConfig(FormulationConfig):
     max_iterations: int = Field(15, ge=1)  # QPs per candidate
     heading_rounds: int = Field(3, ge=1)  # SCP rounds with box headings refreshed
     time_limit: float = Field(10.0, gt=0)  # s per candidate
+    qp_threads: int = Field(1, ge=1)  # component QPs of one SCP iteration in parallel
     accept_ratio: float = Field(0.1, gt=0, lt=1)
     tolerance: float = Field(1e-2, gt=0)  # stop: predicted decrease < tol * (1 + merit)
     # options passed to the backend's solve for the subproblems (keys of its config):
@@ -65,7 +66,7 @@ class SCP:
             trust_radius=c.trust_radius, trust_min=c.trust_min, trust_max=c.trust_max,
             max_iterations=c.max_iterations, time_limit=c.time_limit,
             accept_ratio=c.accept_ratio, tolerance=c.tolerance, min_speed=c.field.min_speed,
-            road_cap=c.road_cap, heading_rounds=c.heading_rounds)
+            road_cap=c.road_cap, heading_rounds=c.heading_rounds, qp_threads=c.qp_threads)
         self.last_info: list[dict] = []
         known = set(type(self.backend.config).model_fields)
         self._qp_options = {k: v for k, v in c.qp_options.items() if k in known}

@@ -64,6 +64,9 @@ BACKENDS: tuple[BackendSpec, ...] = (
                 frozenset({_LS, _QP}), requires=("clarabel", "scipy"), extra="clarabel"),
     BackendSpec("ipopt", "mps_opt.solvers.ipopt_", "IpoptBackend",
                 frozenset({_LS, _QP, _NLP}), requires=("casadi",), extra="casadi"),
+    # perf: batched interior point in numpy for many small banded QPs (constrained_qp)
+    BackendSpec("batched_ipm", "mps_opt.solvers.batched_ipm", "BatchedIpmBackend",
+                frozenset({_LS, _QP}), requires=("scipy",)),
 )
 
 

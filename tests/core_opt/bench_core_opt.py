@@ -3,6 +3,10 @@
     .venv/bin/python tests/core_opt/bench_core_opt.py smoothing   # N=50, J=60, F=80
     .venv/bin/python tests/core_opt/bench_core_opt.py scp [K]      # real 50-agent scene
     .venv/bin/python tests/core_opt/bench_core_opt.py nlp [K]
+    .venv/bin/python tests/core_opt/bench_core_opt.py constrained [K] [solver[:families] ...]
+        # constrained_qp, J=60: one refine() per setting (default: clarabel without
+        # family screening = the original path, clarabel, batched_ipm); for K <= 4 also
+        # the agreement of every trajectory's states with the first setting
 
 Anchors: the lane_graph proposal on the bundled real scenario (50 sim agents).
 """
@@ -99,7 +103,51 @@ def joint(kind: str, K: int):
           np.round(fo_fc(out), 2))
 
 
+def constrained(K: int, settings: list[str]):
+    from mps_opt.formulations.constrained_qp import (ConstrainedQP, ConstrainedQPConfig,
+                                                     solve_constrained)
+    from mps_opt.presets import load_preset
+
+    sc, hist, props = scene(K, 60)
+    batch = prepare(hist, props, 0.1)
+    Kk, J, N, F = batch.shape
+    smooth = get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
+        anchors=batch.anchors, goals=batch.goals,
+        current=np.broadcast_to(batch.current[:, None], (Kk, J, N, 4)),
+        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
+    print(f"constrained_qp on the real scene: N={N}, K={K}, J={J}, F={F} "
+          f"({K * J * N} trajectories)")
+    print(f"{'setting':28s} {'refine s':>9s} {'qp s':>8s} {'QPs':>6s} {'iters':>6s} "
+          f"{'fallbacks':>9s} {'max rel dev':>12s} {'statuses'}")
+    ref = None
+    cur = np.broadcast_to(batch.current[:, None], (Kk, J, N, 4))
+    for setting in settings:
+        solver, _, fam = setting.partition(":")
+        cfg = ConstrainedQPConfig(solver=solver, screen_families=fam != "nofamilies")
+        form = ConstrainedQP(cfg, load_preset("solver", solver))
+        t = time.perf_counter()
+        out = form.refine(hist, props, np.random.default_rng(0))
+        total = time.perf_counter() - t
+        nqp, its, fb = form.last_qp_count, out.iterations, out.fallbacks
+        dev, counts = float("nan"), out.status_counts
+        if K <= 4:  # agreement of every trajectory (a second solve: skipped for large K)
+            states, counts, fb, its, nqp = solve_constrained(cfg, form.backend, batch, hist,
+                                                             np.asarray(smooth))
+            loc = states.copy()
+            loc[..., :2] -= cur[..., None, :2]
+            if ref is None:
+                ref, scale = states, np.abs(loc).max((-1, -2))
+            dev = (np.abs(states - ref).max((-1, -2)) / np.maximum(scale, 1e-9)).max()
+        print(f"{setting:28s} {total:9.2f} {out.seconds['qp']:8.2f} {nqp:6d} {its:6d} "
+              f"{fb:9d} {dev:12.2e} {dict(counts)}")
+
+
 if __name__ == "__main__":
     what = sys.argv[1] if len(sys.argv) > 1 else "smoothing"
     K = int(sys.argv[2]) if len(sys.argv) > 2 else 4
-    smoothing() if what == "smoothing" else joint(what, K)
+    if what == "smoothing":
+        smoothing()
+    elif what == "constrained":
+        constrained(K, sys.argv[3:] or ["clarabel:nofamilies", "clarabel", "batched_ipm"])
+    else:
+        joint(what, K)
