@@ -71,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
         print(f"mps-opt {args.command}: error: {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"mps-opt {args.command}: interrupted", file=sys.stderr)
         return 130
