@@ -103,9 +103,18 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
         for c in chunks:
             run_chunk(c)
 
+    return qp_result(qp, x, statuses, iters, todo, batch, start, backend)
+
+
+def qp_result(qp, x: np.ndarray, statuses, iters: np.ndarray, todo: np.ndarray,
+              batch: tuple, start: float, backend: str, **extras) -> SolveResult:
+    """The SolveResult of a batch of QP items: x [B, n] solved variables, per-item
+    statuses and iterations, ``todo`` the items that were solved. Maps the variables back
+    to ``qp.variable_shape`` (+ ``qp.offset``) where the lowering set them."""
+    B, n = x.shape
     statuses = np.array([SolveStatus(s) for s in statuses] + [None], dtype=object)[:-1]
     extras = {"status_counts": dict(Counter(s.value for s in statuses)),
-              "mean_iterations": float(iters[todo].mean()) if len(todo) else 0.0}
+              "mean_iterations": float(iters[todo].mean()) if len(todo) else 0.0, **extras}
     solution = x.reshape(batch + (n,))
     if qp.variable_shape is not None:
         k = int(np.prod(qp.variable_shape))

@@ -40,14 +40,13 @@ from __future__ import annotations
 
 import functools
 import time
-from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import QPBackendBase, overall_status
+from mps_opt.solvers._qp import QPBackendBase, qp_result
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -504,23 +503,8 @@ class BatchedIpmBackend(QPBackendBase):
             for b, st in zip(retry, np.asarray(res.statuses).reshape(-1)):
                 statuses[b] = SolveStatus(st)
             iters[retry] = np.maximum(iters[retry], res.iterations)
-        statuses = np.array([SolveStatus(s) for s in statuses] + [None], dtype=object)[:-1]
-        extras = {"status_counts": dict(Counter(s.value for s in statuses)),
-                  "mean_iterations": float(iters[todo].mean()) if len(todo) else 0.0,
-                  "bandwidth": pat.bandwidth}
-        solution = x.reshape(batch + (n,))
-        if qp.variable_shape is not None:
-            k = int(np.prod(qp.variable_shape))
-            extras["x"] = solution
-            solution = solution[..., :k].reshape(batch + tuple(qp.variable_shape))
-            if qp.offset is not None:
-                solution = solution + qp.offset
-        return SolveResult(solution=solution,
-                           status=overall_status(statuses[todo]) if len(todo)
-                           else overall_status(statuses),
-                           iterations=int(iters.max()) if B else 0,
-                           seconds=time.perf_counter() - t0, backend=self.name,
-                           statuses=statuses.reshape(batch), extras=extras)
+        return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
+                         bandwidth=pat.bandwidth)
 
 
 def _with(qp: QuadraticProgram, **changes) -> QuadraticProgram:
