@@ -109,19 +109,25 @@ def rollouts_from_proto(proto, source: str = "") -> Rollouts:
     return Rollouts(proto.scenario_id, np.array(ids, dtype=np.int64), *arr)
 
 
-def read_rollouts(path: str | os.PathLike) -> Rollouts:
-    """Read a ``ScenarioRollouts`` binproto file."""
-    from google.protobuf.message import DecodeError
-
-    path = Path(path)
+def read_binproto_bytes(path: Path, what: str = "a ScenarioRollouts binproto") -> bytes:
+    """The bytes of a binproto file; InputError for a missing, directory or empty file."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
     except IsADirectoryError:
-        raise InputError(path, "is a directory, expected a ScenarioRollouts binproto") from None
+        raise InputError(path, f"is a directory, expected {what}") from None
     if not data:
-        raise InputError(path, "empty file, expected a ScenarioRollouts binproto")
+        raise InputError(path, f"empty file, expected {what}")
+    return data
+
+
+def read_rollouts(path: str | os.PathLike) -> Rollouts:
+    """Read a ``ScenarioRollouts`` binproto file."""
+    from google.protobuf.message import DecodeError
+
+    path = Path(path)
+    data = read_binproto_bytes(path)
     proto = _submission_pb2().ScenarioRollouts()
     try:
         proto.ParseFromString(data)

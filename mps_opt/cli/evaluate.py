@@ -43,14 +43,9 @@ def read_rollouts_protos(path: Path) -> list:
     from google.protobuf.message import DecodeError
     from waymo_open_dataset.protos import sim_agents_submission_pb2 as pb
 
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "no such file") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a directory, expected a ScenarioRollouts binproto") from None
-    if not data:
-        raise InputError(path, "empty file, expected a ScenarioRollouts binproto")
+    from mps_opt.rollouts import read_binproto_bytes
+
+    data = read_binproto_bytes(path)
     sub = pb.SimAgentsChallengeSubmission()
     try:
         sub.ParseFromString(data)
