@@ -167,13 +167,15 @@ def edge_index(scenario, origin: np.ndarray, settings: EdgeSettings,
     scenario and settings)."""
     key = (scenario.scenario_id, scenario.source, id(scenario.road_map), tuple(origin),
            settings, round(radius, 1))
-    idx = _EDGE_CACHE.get(key)
-    if idx is None:
-        pts = road_edge_points(scenario.road_map, settings.spacing) - origin
-        idx = RoadEdgeIndex.build(pts, settings.cell, settings.neighbors, radius)
-        if len(_EDGE_CACHE) > 16:
-            _EDGE_CACHE.clear()
-        _EDGE_CACHE[key] = idx
+    hit = _EDGE_CACHE.get(key)
+    # the entry holds its road map: an id() of a freed map can be reused by another one
+    if hit is not None and hit[0] is scenario.road_map:
+        return hit[1]
+    pts = road_edge_points(scenario.road_map, settings.spacing) - origin
+    idx = RoadEdgeIndex.build(pts, settings.cell, settings.neighbors, radius)
+    if len(_EDGE_CACHE) > 16:
+        _EDGE_CACHE.clear()
+    _EDGE_CACHE[key] = (scenario.road_map, idx)
     return idx
 
 

@@ -109,7 +109,7 @@ class RoadEdgeGrid:
                 clearance.reshape(shape), found.reshape(shape))
 
 
-_CACHE: dict[tuple, RoadEdgeGrid] = {}
+_CACHE: dict[tuple, tuple] = {}  # key -> (road_map, grid)
 _TREES: dict[int, tuple] = {}
 
 
@@ -136,8 +136,9 @@ def road_edge_grid(road_map, cell: float = 1.0, radius: float = 5.0) -> RoadEdge
     """The grid of a scenario's road edges (cached per map object, cell and radius)."""
     key = (id(road_map), float(cell), float(radius))
     hit = _CACHE.get(key)
-    if hit is not None:
-        return hit
+    # the entry holds its road map: an id() of a freed map can be reused by another one
+    if hit is not None and hit[0] is road_map:
+        return hit[1]
     starts, ends = [], []
     for pl in road_map.road_edges:
         p = np.asarray(pl.points, float)[:, :2]
@@ -175,7 +176,7 @@ def road_edge_grid(road_map, cell: float = 1.0, radius: float = 5.0) -> RoadEdge
                             nearest.reshape(shape).astype(np.int64))
     if len(_CACHE) > 8:
         _CACHE.clear()
-    _CACHE[key] = grid
+    _CACHE[key] = (road_map, grid)
     return grid
 
 
