@@ -16,10 +16,15 @@ import sys
 
 from mps_opt.errors import MpsOptError
 
-# Subcommand modules, in help order. A module that fails to import (e.g. a missing
-# optional dependency) only disables its own subcommand.
+# Subcommand modules, in help order. They import their heavy dependencies (torch, ray,
+# TensorFlow, solvers) only when run, so every command is listed on any install.
 COMMANDS = ("inspect", "simulate", "evaluate", "sweep", "render", "convert")
 BENCH_COMMANDS = ("bench_solvers", "bench_metrics", "bench_proposals", "bench_simulate")
+
+
+def _register(subparsers, names) -> None:
+    for name in names:
+        importlib.import_module(f"mps_opt.cli.{name}").register(subparsers)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,24 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Model Predictive Simulation: proposals, refinement, WOSAC metrics.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"mps_opt.cli.{name}")
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith("mps_opt.cli"):
-                continue  # not written yet
-            raise
-        mod.register(sub)
+    _register(sub, COMMANDS)
     bench = sub.add_parser("bench", help="benchmarks that print tables (or JSON lines)")
-    bench_sub = bench.add_subparsers(dest="bench_command", metavar="WHAT")
-    for name in BENCH_COMMANDS:
-        try:
-            mod = importlib.import_module(f"mps_opt.cli.{name}")
-        except ModuleNotFoundError as e:
-            if e.name and e.name.startswith("mps_opt.cli"):
-                continue
-            raise
-        mod.register(bench_sub)
+    _register(bench.add_subparsers(dest="bench_command", metavar="WHAT"), BENCH_COMMANDS)
     bench.set_defaults(func=lambda args: (bench.print_help(), 2)[1])
     return parser
 
