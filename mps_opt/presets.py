@@ -96,14 +96,22 @@ def validate_config(kind: Kind, data: dict, where: str = "<config>") -> BaseMode
         raise ConfigError(f"{where}: key {key!r}: {err['msg']}{more}") from None
 
 
+def read_yaml_file(path: str | Path, what: str) -> Any:
+    """The parsed YAML of a config file; ConfigError naming the file when it is missing
+    (``no such {what}``) or not valid YAML."""
+    try:
+        return yaml.safe_load(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such {what}") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+
+
 def load_preset(kind: Kind, name_or_path: str,
                 overrides: dict[str, object] | None = None) -> BaseModel:
     """Read, merge dotted ``overrides`` into, and validate a preset."""
     path = preset_path(_kind(kind), name_or_path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    data = read_yaml_file(path, f"{kind} preset file")
     if data is None:
         data = {}
     if not isinstance(data, dict):

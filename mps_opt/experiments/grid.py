@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from mps_opt.errors import ConfigError
@@ -237,11 +236,7 @@ def check_cells(grid: Grid, cells) -> None:
 def load_grid(path: str | os.PathLike, shared: str | os.PathLike | None = None,
               check: bool = True) -> Grid:
     """Read and validate a grid YAML file (ConfigError naming the file and key)."""
+    from mps_opt.presets import read_yaml_file
+
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such grid file") from None
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
-    return parse_grid(data, path, shared, check)
+    return parse_grid(read_yaml_file(path, "grid file"), path, shared, check)
