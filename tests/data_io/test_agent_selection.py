@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import ALL_JSON, ALL_TFRECORDS, ids
+from io_paths import ALL_JSON, ALL_TFRECORDS, ids
 from mps_opt.data import load_scenario
 from mps_opt.data.agents import eval_agent_ids, eval_agent_indices, sim_agent_ids, sim_agent_indices
 from mps_opt.data.womd import iter_scenario_protos, scenario_from_proto, scenario_to_proto

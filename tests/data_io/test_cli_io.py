@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import LOCAL_JSON, LOCAL_SUBMISSION, LOCAL_TFRECORD, SHARED_TFRECORDS, TESTS_DATA
+from io_paths import LOCAL_JSON, LOCAL_SUBMISSION, LOCAL_TFRECORD, SHARED_TFRECORDS, TESTS_DATA
 from mps_opt.cli import main
 from mps_opt.data.tfrecord import iter_records, write_records
 from mps_opt.rollouts import rollouts_from_proto, write_rollouts

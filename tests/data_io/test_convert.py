@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import LOCAL_JSON, UNIQUE_JSON
+from io_paths import LOCAL_JSON, UNIQUE_JSON
 from mps_opt.data import load_scenario
 from mps_opt.data.agents import sim_agent_indices
 from mps_opt.data.convert import json_to_tfrecord

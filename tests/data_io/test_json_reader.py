@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ALL_JSON, LOCAL_JSON, ids
+from io_paths import ALL_JSON, LOCAL_JSON, ids
 from mps_opt.data import load_scenario
 from mps_opt.data.gpudrive_json import heading_unit, load_json_scenario
 from mps_opt.data.types import ObjectType, SignalState

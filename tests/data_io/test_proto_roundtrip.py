@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import ALL_JSON, ALL_TFRECORDS, ids
+from io_paths import ALL_JSON, ALL_TFRECORDS, ids
 from mps_opt.data import load_scenario
 from mps_opt.data.types import Scenario
 from mps_opt.data.womd import scenario_from_proto, scenario_to_proto

@@ -9,7 +9,7 @@ import tarfile
 import numpy as np
 import pytest
 
-from conftest import LOCAL_SUBMISSION, LOCAL_TFRECORD
+from io_paths import LOCAL_SUBMISSION, LOCAL_TFRECORD
 from mps_opt.data import load_scenario
 from mps_opt.data.womd import iter_scenario_protos
 from mps_opt.errors import ConfigError, RolloutsError

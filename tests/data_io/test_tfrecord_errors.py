@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from conftest import LOCAL_JSON, LOCAL_SUBMISSION, LOCAL_TFRECORD
+from io_paths import LOCAL_JSON, LOCAL_SUBMISSION, LOCAL_TFRECORD
 from mps_opt.data.tfrecord import encode_record, iter_records, masked_crc32c, write_records
 from mps_opt.data.womd import iter_scenario_protos, iter_tfrecord_scenarios
 from mps_opt.errors import InputError
