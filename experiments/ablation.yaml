@@ -4,8 +4,11 @@
 #   mps-opt sweep experiments/ablation.yaml --out runs/ablation [--executor ray --workers W]
 #
 # Rows: per proposal model, no refinement (one candidate uniformly at random, the paper's
-# "+RAND" row) and every refining formulation; formulations that several backends solve
-# appear once per backend (same optimum to solver tolerance, different cost).
+# "+RAND" row) and the paper's two_step; with lane-graph proposals also two_step solved by
+# Gauss-Newton (same optimum, different cost) and the joint formulations scp and nlp.
+# constrained_qp, and scp / nlp with the other proposal models, cost too much to run on
+# every scene of a 2-core machine: they are in ablation_extra.yaml (the small scenes).
+# On a 2-core machine this grid takes about 4 hours (RESULTS.md has the measured times).
 # Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
 # every 10 steps (1 Hz). ${shared} is $MPS_OPT_SHARED or ../shared beside the repository.
 # To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
@@ -37,14 +40,6 @@ cells:
     formulation: two_step
     solver: gauss_newton
     proposal: lane_graph
-  - name: constrained_qp-osqp-lane_graph
-    formulation: constrained_qp
-    solver: osqp
-    proposal: lane_graph
-  - name: constrained_qp-clarabel-lane_graph
-    formulation: constrained_qp
-    solver: clarabel
-    proposal: lane_graph
   - name: scp-lane_graph
     formulation: scp
     proposal: lane_graph
@@ -63,17 +58,13 @@ cells:
     solver: closed_form
     proposal: constant_velocity
     set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
-  - name: constrained_qp-osqp-constant_velocity
-    formulation: constrained_qp
-    solver: osqp
-    proposal: constant_velocity
-    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
-  - name: scp-constant_velocity
-    formulation: scp
-    proposal: constant_velocity
-    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
-  - name: nlp-ipopt-constant_velocity
-    formulation: nlp
-    solver: ipopt
-    proposal: constant_velocity
-    set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
+  # --- the learned proposal (small MTR-style transformer; its demo checkpoint was trained
+  #     on the two TFRecord scenes, so its rows there are in-sample) ---
+  - name: no_refinement-learned
+    formulation: no_refinement
+    proposal: learned
+    set: {formulation.score: false}
+  - name: two_step-closed_form-learned
+    formulation: two_step
+    solver: closed_form
+    proposal: learned

@@ -85,6 +85,18 @@ def test_bundled_grids_parse():
     smoke = load_grid(REPO / "experiments" / "smoke.yaml")
     assert len(smoke.cells) == 2 and all(p.exists() for p in smoke.scenarios)
     ablation = load_grid(REPO / "experiments" / "ablation.yaml")
-    forms = {c.formulation for c in ablation.cells}
-    assert {"no_refinement", "two_step"} <= forms
-    assert all(c.resolve(ablation.base).sim.rollouts == 32 for c in ablation.cells)
+    extra = load_grid(REPO / "experiments" / "ablation_extra.yaml")
+    # between them, the two grids cover every formulation and every proposal model
+    grids = (ablation, extra)
+    assert {c.formulation for g in grids for c in g.cells} == {
+        "no_refinement", "two_step", "constrained_qp", "scp", "nlp"}
+    assert {c.proposal for g in grids for c in g.cells} == {
+        "lane_graph", "constant_velocity", "learned"}
+    for g in grids:  # the challenge settings
+        assert all(c.resolve(g.base).sim.rollouts == 32 for c in g.cells)
+    # a cell name in both grids is the same experiment (its rows are comparable)
+    main = {c.name: c for c in ablation.cells}
+    shared = [c for c in extra.cells if c.name in main]
+    assert shared
+    for c in shared:
+        assert c.resolve(extra.base) == main[c.name].resolve(ablation.base), c.name
