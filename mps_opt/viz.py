@@ -172,3 +172,50 @@ def render_rollout(scenario: Scenario, rollouts, out: str | os.PathLike, *, roll
     out = Path(out)
     imageio.mimsave(out, frames, duration=1.0 / fps, loop=0)
     return out
+
+
+def render_rollout_fan(scenario: Scenario, rollouts, out: str | os.PathLike, *,
+                       dpi: int = 150, max_rollouts: int | None = None) -> Path:
+    """PNG of every simulated rollout at once: per agent (one colour each), the paths of
+    all K rollouts as thin lines from the current step, the box at the current step and
+    the logged future dashed in black where the log has it. Where the rollouts of an
+    agent fan out (turn or go straight, yield or not), the simulation is multi-modal."""
+    from matplotlib.collections import LineCollection
+
+    plt = _plt()
+    tr, t0 = scenario.tracks, scenario.current_time_index
+    idx = tr.index_of(rollouts.object_id)
+    K = rollouts.num_rollouts if max_rollouts is None else min(max_rollouts,
+                                                               rollouts.num_rollouts)
+    x0, y0 = tr.x[idx, t0], tr.y[idx, t0]
+    # [K, N, 1 + T] paths from the current position
+    xs = np.concatenate([np.broadcast_to(x0, (K, len(idx)))[..., None], rollouts.x[:K]], -1)
+    ys = np.concatenate([np.broadcast_to(y0, (K, len(idx)))[..., None], rollouts.y[:K]], -1)
+    cmap = plt.get_cmap("tab20")
+    cols = [cmap(i % 20) for i in range(len(idx))]
+    fig, ax = plt.subplots(figsize=(8, 8))
+    draw_map(ax, scenario)
+    paths = np.stack([xs, ys], -1).transpose(1, 0, 2, 3)  # [N, K, 1 + T, 2]
+    alpha = max(0.3, min(0.8, 8.0 / max(K, 1)))
+    for n, c in enumerate(cols):
+        ax.add_collection(LineCollection(list(paths[n]), colors=[c], linewidths=1.0,
+                                         alpha=alpha, zorder=5))
+    t_end = min(tr.valid.shape[1], t0 + 1 + rollouts.x.shape[-1])
+    fut = tr.valid[idx, t0:t_end]
+    for n in range(len(idx)):  # the log's future, where it exists
+        v = fut[n]
+        if v.sum() >= 2:
+            ax.plot(tr.x[idx[n], t0:t_end][v], tr.y[idx[n], t0:t_end][v], "--", color="k",
+                    lw=0.6, alpha=0.7, zorder=6)
+    corners = box_corners(x0, y0, tr.heading[idx, t0], tr.length[idx, t0], tr.width[idx, t0])
+    draw_boxes(ax, corners, cols, zorder=7)
+    _view(ax, np.stack([x0, y0], axis=-1), margin=25.0)
+    ax.set_aspect("equal")
+    ax.set_title(f"{scenario.scenario_id}: {K} rollouts of {len(idx)} agents from step {t0} "
+                 f"(one colour per agent; dashed: the log)", fontsize=8)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    out = Path(out)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return out

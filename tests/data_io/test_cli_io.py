@@ -105,6 +105,28 @@ def test_render_gif_of_a_rollout(capsys, tmp_path):
     assert not np.array_equal(frames[20], frames[80])  # it moves
 
 
+def test_render_png_of_every_rollout(capsys, tmp_path, official_rollouts):
+    import dataclasses
+
+    import imageio.v2 as imageio
+
+    out = tmp_path / "fan.png"
+    code, _, err = run(capsys, "render", LOCAL_TFRECORD, "--rollouts", LOCAL_SUBMISSION,
+                       "--out", out)
+    assert code == 0, err
+    fan = imageio.imread(out)[..., :3].astype(int)
+    # the same rollouts with every rollout moved 30 m sideways but the first: if all
+    # rollouts are drawn, the picture changes; if only the first were, it would not
+    r = official_rollouts
+    moved = dataclasses.replace(r, x=np.concatenate([r.x[:1], r.x[1:] + 30.0]))
+    other = write_rollouts(tmp_path / "moved.binproto", moved)
+    out2 = tmp_path / "fan2.png"
+    assert run(capsys, "render", LOCAL_TFRECORD, "--rollouts", other, "--out", out2)[0] == 0
+    fan2 = imageio.imread(out2)[..., :3].astype(int)
+    assert fan.shape == fan2.shape and min(fan.shape[:2]) > 500
+    assert (np.abs(fan - fan2).sum(-1) > 0).mean() > 0.001
+
+
 def test_bad_inputs_exit_2_with_one_line(capsys, tmp_path, corrupt_tfrecord, official_rollouts):
     missing = tmp_path / "missing.tfrecord"
     assert_one_line_error(*run(capsys, "inspect", missing)[::2], "missing.tfrecord", "no such file")
@@ -146,6 +168,8 @@ def test_bad_inputs_exit_2_with_one_line(capsys, tmp_path, corrupt_tfrecord, off
                           "not a Scenario")
     # Wrong output kinds / rollout index.
     assert_one_line_error(*run(capsys, "render", LOCAL_TFRECORD, "--out", tmp_path / "x.jpg")[::2], ".png")
+    assert_one_line_error(*run(capsys, "render", LOCAL_TFRECORD, "--rollouts", LOCAL_SUBMISSION,
+                               "--out", tmp_path / "x.jpg")[::2], ".gif", ".png")
     assert_one_line_error(*run(capsys, "render", LOCAL_TFRECORD, "--rollouts", LOCAL_SUBMISSION,
                                "--out", tmp_path / "x.gif", "--rollout", 40)[::2], "--rollout 40")
 
