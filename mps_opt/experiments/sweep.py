@@ -181,7 +181,8 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, executor: str = "local"
               progress: bool = False,
               log: Callable[[str], None] | None = None) -> list[CellResult]:
     """Run (or resume) every cell of ``grid`` into ``out_dir/<cell>/``, score it, and
-    write ``results.csv``, ``results.md`` and ``plots/`` (when ``tables``/``plots``).
+    write ``results.csv``, ``per_scenario.csv``, ``results.md`` and ``plots/`` (when
+    ``tables``/``plots``).
 
     scenarios: replaces the grid's scenario list. metrics_config: replaces the grid's.
     cells: run only the named cells (the tables cover those).
@@ -235,10 +236,12 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, executor: str = "local"
                                   config.proposal.name, cell_dir, metrics, stats, failed,
                                   summary["done"], computed))
     if tables:
-        from mps_opt.experiments.tables import build_table, write_csv, write_markdown
+        from mps_opt.experiments.tables import (build_table, write_csv, write_markdown,
+                                                write_per_scenario_csv)
 
         table = build_table(results)
         write_csv(table, out / "results.csv")
+        write_per_scenario_csv(results, out / "per_scenario.csv")
         write_markdown(table, out / "results.md", title=f"{grid.name} ({mcfg} metrics)")
     if plots:
         from mps_opt.experiments.plots import write_plots

@@ -190,6 +190,32 @@ def write_csv(table: Table, path: str | os.PathLike) -> Path:
     return path
 
 
+def write_per_scenario_csv(results, path: str | os.PathLike) -> Path:
+    """One line per (cell, scenario): the cell's identity, the scenario id and agent
+    count, every metric and the wall time; for paired comparisons of cells beyond the
+    mean (the table's rows are means over these lines)."""
+    path = Path(path)
+    metrics = [m for m in METRICS if any(m in d for r in results for d in r.metrics.values())]
+    cols = ["cell", "formulation", "solver", "proposal", "scenario_id", "num_agents",
+            *metrics, "seconds", "fallbacks"]
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in results:
+            for sid, values in r.metrics.items():
+                st = r.stats.get(sid) or {}
+                rec = {"cell": r.cell.name, "formulation": r.formulation, "solver": r.solver,
+                       "proposal": r.proposal, "scenario_id": sid,
+                       "num_agents": st.get("num_agents", ""),
+                       "seconds": _num(st.get("seconds", {}).get("total", math.nan)),
+                       "fallbacks": st.get("fallbacks", "")}
+                rec.update({m: _num(values[m]) for m in metrics if m in values})
+                w.writerow({c: rec.get(c, "") for c in cols})
+    os.replace(tmp, path)
+    return path
+
+
 def read_csv(path: str | os.PathLike) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))

@@ -52,6 +52,14 @@ def test_smoke_sweep_writes_cells_tables_and_plots(sweep_dir):
     # The delta column is the paired difference against the no-refinement row.
     assert float(rows[1]["delta_metametric_mean"]) == pytest.approx(
         float(rows[1]["metametric_mean"]) - float(rows[0]["metametric_mean"]), abs=1e-12)
+    # per_scenario.csv: one line per (cell, scenario) whose values are the cached metrics
+    per = read_csv(sweep_dir / "per_scenario.csv")
+    assert [(p["cell"], p["scenario_id"]) for p in per] == [
+        (c.name, "637f20cafde22ff8") for c in grid.cells]
+    for p, c in zip(per, grid.cells):
+        cached = json.loads((sweep_dir / c.name / "637f20cafde22ff8.metrics.2024.json").read_text())
+        assert float(p["metametric"]) == cached["metrics"]["metametric"]
+        assert p["num_agents"] == "50" and float(p["seconds"]) > 0
     md = (sweep_dir / "results.md").read_text()
     assert "| two_step / closed_form | lane_graph | 1 |" in md and "Δ meta" in md
     for name in ("likelihoods.png", "realism_vs_time.png", "collision_vs_time.png"):
