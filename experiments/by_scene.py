@@ -3,6 +3,7 @@ scene-size groups (sim agents), from the sweep's ``per_scenario.csv``.
 
     .venv/bin/python experiments/by_scene.py runs/ablation/per_scenario.csv \
         [--metric metametric] [--bins 20]   # groups: < 20 sim agents, >= 20
+        [--against CELL]                    # + paired differences against CELL
 
 Prints Markdown (scenarios sorted by agent count, columns = cells).
 """
@@ -21,6 +22,9 @@ def main() -> int:
     p.add_argument("--metric", default="metametric")
     p.add_argument("--bins", type=int, nargs="*", default=[20],
                    help="agent-count edges of the scene-size groups")
+    p.add_argument("--against", metavar="CELL",
+                   help="also print every cell's paired difference from CELL (mean ± SE "
+                        "over the scenarios both have)")
     a = p.parse_args()
     with open(a.csv, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -57,6 +61,26 @@ def main() -> int:
                          (f"{sum(v) / len(v):.4f} (n={len(v)})" if v else "-"))
         label = f">= {lo}" if hi == 10 ** 9 else f"{lo}-{hi - 1}"
         print(f"| {label} | {len(ss)} | " + " | ".join(means) + " |")
+    if a.against:
+        if a.against not in cells:
+            raise SystemExit(f"{a.csv}: no cell {a.against!r}; cells: {', '.join(cells)}")
+        print(f"\npaired difference of {a.metric} against {a.against} (mean ± SE over "
+              f"scenarios)\n")
+        print("| cell | n | mean diff ± SE | scenarios higher / lower |")
+        print("|---|---|---|---|")
+        for c in cells:
+            if c == a.against:
+                continue
+            d = [value[(c, s)] - value[(a.against, s)] for s in scenes
+                 if (c, s) in value and (a.against, s) in value]
+            d = [x for x in d if not math.isnan(x)]
+            if not d:
+                continue
+            mean = sum(d) / len(d)
+            se = (math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d))
+                  if len(d) > 1 else math.nan)
+            print(f"| {c} | {len(d)} | {mean:+.4f} ± {se:.4f} | "
+                  f"{sum(x > 0 for x in d)} / {sum(x < 0 for x in d)} |")
     return 0
 
 
