@@ -211,7 +211,9 @@ def test_resampled_polyline_keeps_ends_and_spacing(pts, spacing):
     p = np.array(pts, dtype=np.float64)
     q = resample_polyline(p, spacing)
     seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
-    if seg.sum() < 1e-9:
+    if (seg <= 1e-9).all():  # one distinct point (vertices within 1e-9 m are repeats)
+        assert q.shape == (1, 2)
+        np.testing.assert_allclose(q[0], p[0], atol=1e-9)
         return
     np.testing.assert_allclose(q[0], p[0], atol=1e-9)
     np.testing.assert_allclose(q[-1], p[-1], atol=1e-9)
