@@ -8,7 +8,7 @@
 # Gauss-Newton (same optimum, different cost) and the joint formulations scp and nlp.
 # constrained_qp, and scp / nlp with the other proposal models, cost too much to run on
 # every scene of a 2-core machine: they are in ablation_extra.yaml (the small scenes).
-# On a 2-core machine this grid takes about 4 hours (RESULTS.md has the measured times).
+# One worker on a 2-core machine: about 4.5 hours (scp 78 min, nlp 169 min; RESULTS.md).
 # Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
 # every 10 steps (1 Hz). ${shared} is $MPS_OPT_SHARED or ../shared beside the repository.
 # To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
