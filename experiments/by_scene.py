@@ -15,6 +15,8 @@ import csv
 import math
 from collections import defaultdict
 
+from mps_opt.experiments.tables import summarize
+
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -76,10 +78,8 @@ def main() -> int:
             d = [x for x in d if not math.isnan(x)]
             if not d:
                 continue
-            mean = sum(d) / len(d)
-            se = (math.sqrt(sum((x - mean) ** 2 for x in d) / (len(d) - 1) / len(d))
-                  if len(d) > 1 else math.nan)
-            print(f"| {c} | {len(d)} | {mean:+.4f} ± {se:.4f} | "
+            st = summarize(d)  # the sweep tables' mean and standard error
+            print(f"| {c} | {len(d)} | {st.mean:+.4f} ± {st.se:.4f} | "
                   f"{sum(x > 0 for x in d)} / {sum(x < 0 for x in d)} |")
     return 0
 
