@@ -42,10 +42,12 @@ def _run(args) -> int:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("render", help="draw a scenario (.png), a rollout (.gif) or all rollouts (.png)")
+    p = subparsers.add_parser("render", help="draw a scenario (.png), a rollout (.gif) or "
+                              "all rollouts (.png)")
     p.add_argument("path", type=Path, help="scenario .tfrecord or .json")
-    p.add_argument("--out", type=Path, required=True, help="output .png or .gif (with --rollouts: .gif animates one "
-                   "rollout, .png draws every rollout's paths)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="output .png or .gif (with --rollouts: .gif animates one rollout, "
+                        ".png draws every rollout's paths)")
     p.add_argument("--index", type=int, default=0, help="record of a multi-scenario TFRecord")
     p.add_argument("--rollouts", type=Path, help="ScenarioRollouts binproto to animate")
     p.add_argument("--rollout", type=int, default=0, help="which of the rollouts (0-based)")

@@ -180,11 +180,16 @@ def write_csv(table: Table, path: str | os.PathLike) -> Path:
         for m, st in r.delta.items():
             rec.update({f"delta_{m}_mean": _num(st.mean), f"delta_{m}_se": _num(st.se)})
         lines.append(rec)
+    return _write_rows(path, cols, lines)
+
+
+def _write_rows(path: Path, cols: list[str], records) -> Path:
+    """CSV of ``records`` (dicts; missing columns empty), written atomically."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
-        for rec in lines:
+        for rec in records:
             w.writerow({c: rec.get(c, "") for c in cols})
     os.replace(tmp, path)
     return path
@@ -198,22 +203,18 @@ def write_per_scenario_csv(results, path: str | os.PathLike) -> Path:
     metrics = [m for m in METRICS if any(m in d for r in results for d in r.metrics.values())]
     cols = ["cell", "formulation", "solver", "proposal", "scenario_id", "num_agents",
             *metrics, "seconds", "fallbacks"]
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        for r in results:
-            for sid, values in r.metrics.items():
-                st = r.stats.get(sid) or {}
-                rec = {"cell": r.cell.name, "formulation": r.formulation, "solver": r.solver,
-                       "proposal": r.proposal, "scenario_id": sid,
-                       "num_agents": st.get("num_agents", ""),
-                       "seconds": _num(st.get("seconds", {}).get("total", math.nan)),
-                       "fallbacks": st.get("fallbacks", "")}
-                rec.update({m: _num(values[m]) for m in metrics if m in values})
-                w.writerow({c: rec.get(c, "") for c in cols})
-    os.replace(tmp, path)
-    return path
+    lines = []
+    for r in results:
+        for sid, values in r.metrics.items():
+            st = r.stats.get(sid) or {}
+            rec = {"cell": r.cell.name, "formulation": r.formulation, "solver": r.solver,
+                   "proposal": r.proposal, "scenario_id": sid,
+                   "num_agents": st.get("num_agents", ""),
+                   "seconds": _num(st.get("seconds", {}).get("total", math.nan)),
+                   "fallbacks": st.get("fallbacks", "")}
+            rec.update({m: _num(values[m]) for m in metrics if m in values})
+            lines.append(rec)
+    return _write_rows(path, cols, lines)
 
 
 def read_csv(path: str | os.PathLike) -> list[dict[str, str]]:
