@@ -13,9 +13,15 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from collections import defaultdict
 
 from mps_opt.experiments.tables import summarize
+
+
+def _fail(msg: str):
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
 
 
 def main() -> int:
@@ -28,12 +34,15 @@ def main() -> int:
                    help="also print every cell's paired difference from CELL (mean ± SE "
                         "over the scenarios both have)")
     a = p.parse_args()
-    with open(a.csv, newline="") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(a.csv, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        _fail(f"{a.csv}: {e.strerror}")
     if not rows:
-        raise SystemExit(f"{a.csv}: no rows")
+        _fail(f"{a.csv}: no rows")
     if a.metric not in rows[0]:
-        raise SystemExit(f"{a.csv}: no column {a.metric!r}")
+        _fail(f"{a.csv}: no column {a.metric!r}")
     cells = list(dict.fromkeys(r["cell"] for r in rows))
     value = {(r["cell"], r["scenario_id"]): float(r[a.metric]) if r[a.metric] else math.nan
              for r in rows}
@@ -65,7 +74,7 @@ def main() -> int:
         print(f"| {label} | {len(ss)} | " + " | ".join(means) + " |")
     if a.against:
         if a.against not in cells:
-            raise SystemExit(f"{a.csv}: no cell {a.against!r}; cells: {', '.join(cells)}")
+            _fail(f"{a.csv}: no cell {a.against!r}; cells: {', '.join(cells)}")
         print(f"\npaired difference of {a.metric} against {a.against} (mean ± SE over "
               f"scenarios)\n")
         print("| cell | n | mean diff ± SE | scenarios higher / lower |")
