@@ -7,7 +7,7 @@ then ``refine(history, proposals, rng)`` at every replan with all K rollouts bat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -35,6 +35,8 @@ class Refinement:
     fallbacks: solves (trajectories) that fell back (to anchors, constant velocity, ...).
     seconds: stage wall times, e.g. {"smooth": .., "score": .., "select": ..}.
     iterations: solver iterations (max over the call).
+    info: formulation diagnostics of this call (JSON-ready: numbers, lists, strings),
+      e.g. the factorized selection's energies per stage and BP convergence.
     """
 
     trajectory: np.ndarray
@@ -45,6 +47,7 @@ class Refinement:
     fallbacks: int
     seconds: dict[str, float]
     iterations: int = 0
+    info: dict = field(default_factory=dict)
 
 
 @runtime_checkable

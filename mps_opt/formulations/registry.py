@@ -23,6 +23,7 @@ class FormulationSpec:
 FORMULATIONS: tuple[FormulationSpec, ...] = (
     FormulationSpec("no_refinement", "mps_opt.formulations.no_refinement", "NoRefinement"),
     FormulationSpec("two_step", "mps_opt.formulations.two_step", "TwoStep"),
+    FormulationSpec("factorized", "mps_opt.formulations.factorized", "Factorized"),
     # core-opt (rows to be adjusted by their owner)
     FormulationSpec("constrained_qp", "mps_opt.formulations.constrained_qp", "ConstrainedQP"),
     FormulationSpec("scp", "mps_opt.formulations.scp", "SCP"),

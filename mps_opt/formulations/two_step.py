@@ -36,9 +36,14 @@ def empty_refinement(K: int, J: int, N: int, F: int, status: SolveStatus) -> Ref
 def selected_world(states: np.ndarray, chosen: np.ndarray, batch: CandidateBatch) -> np.ndarray:
     """[K, N, F, 4] the chosen candidates' states in the world frame (float64)."""
     K = states.shape[0]
-    traj = np.asarray(states[np.arange(K), chosen], dtype=np.float64)
+    return frame_to_world(states[np.arange(K), chosen], batch)
+
+
+def frame_to_world(traj: np.ndarray, batch: CandidateBatch) -> np.ndarray:
+    """[K, N, F, 4] scene-frame states -> world frame (float64); absent agents are held
+    where they are, at zero velocity."""
+    traj = np.array(traj, dtype=np.float64)
     traj[..., :2] += batch.origin
-    # absent agents: held where they are
     absent = ~batch.present
     if absent.any():
         held = batch.current[..., :2] + batch.origin

@@ -29,6 +29,9 @@ from mps_opt.scene import SceneHistory, initial_history
 from mps_opt.sim.config import RunConfig
 
 
+_MAX_SELECTION_RECORDS = 64  # per-call diagnostics kept in run.json
+
+
 @dataclass
 class RunStats:
     """What happened in one scenario's simulation (written to run.json)."""
@@ -41,6 +44,8 @@ class RunStats:
     errors: list[str] = field(default_factory=list)
     replans: int = 0
     seed: list[int] = field(default_factory=list)
+    # per MPS call, the formulation's diagnostics (Refinement.info), with its step
+    selection: list[dict] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +58,7 @@ class RunStats:
             "num_errors": len(self.errors),
             "replans": self.replans,
             "seed": self.seed,
+            **({"selection": self.selection[:_MAX_SELECTION_RECORDS]} if self.selection else {}),
         }
 
 
@@ -165,6 +171,8 @@ class Simulator:
         for k, v in ref.seconds.items():
             stats.seconds[f"refine.{k}"] += v
         stats.status_counts.update(ref.status_counts)
+        if ref.info:
+            stats.selection.append({"step": int(history.step), **ref.info})
         stats.fallbacks += int(ref.fallbacks)
         states = np.asarray(ref.trajectory[:, :, :r], dtype=np.float64)
         bad = ~np.isfinite(states).all(axis=(-1, -2))  # [K, N]

@@ -1,0 +1,33 @@
+# two_step's per-agent smoothing, then one candidate chosen per agent (not one joint
+# sample) on the pairwise factor graph: unary f_M, f_G, f_L, f_A, f_O and the proposal's
+# prior, pairwise f_C between agents that can touch. BP + coordinate descent find the
+# mode, Gibbs sweeps at the softmin temperature draw each rollout's choice near it.
+name: factorized
+solver: closed_form
+dt: 0.1
+threads: 2            # f_O beside the pairwise tables
+temperature: 1.0      # softmin temperature of the draw; 0: the mode
+weights:
+  motion: 1.0
+  goal: 1.0
+  linear_motion: 1.0
+  velocity_change: 2.0
+  obstacle: 1.0
+  collision: 1.0
+field:
+  length_scale: 1.0
+  width_scale: 1.0
+  cutoff: 3.0
+  road_edge_spacing: 0.5
+  obstacle_neighbors: 8
+  grid_cell: 1.0
+  min_speed: 0.5
+max_candidates: 24    # distinct candidates kept per agent (the most drawn)
+prior_weight: 1.0     # weight of log(number of samples that drew the candidate)
+iterations: 10        # BP iterations (0: none)
+damping: 0.5          # message = damping * old + (1 - damping) * new
+tolerance: 1.0e-3     # BP stops when no message moves more than this
+icm_sweeps: 10        # coordinate-descent sweeps to a local minimum
+sample_sweeps: 2      # Gibbs sweeps at `temperature` after ICM (0: the mode)
+pair_radius: null     # m: pairs starting farther apart are not edges (null: exact pruning)
+pair_steps: null      # f_C over the first steps only (null: the whole horizon)
