@@ -113,6 +113,15 @@ def _run(args) -> int:
         values = evaluate_official(s_proto if s_proto is not None else scenario, r_proto, args.config)
     else:
         values = _fast(scenario, rollouts, args.config)
+    if getattr(args, "collisions", False):
+        from mps_opt.metrics.collisions import collision_report
+
+        report = collision_report(scenario, rollouts)
+        report.pop("scenario_id")
+        if args.json:
+            values = {**values, "collisions": report}
+        else:
+            _print_collisions(report)
     if args.json:
         print(json.dumps({"scenario_id": scenario.scenario_id, "metrics": args.metrics,
                           "config": args.config, **values}))
@@ -122,6 +131,19 @@ def _run(args) -> int:
             text = f"{v:.6f}" if isinstance(v, float) and math.isfinite(v) else str(v)
             print(f"  {k:45s} {text}")
     return 0
+
+
+def _print_collisions(report: dict) -> None:
+    rows = [(r["rollout"], p) for r in report["rollouts"] for p in r["pairs"]]
+    print(f"collisions: {len(rows)} (rollout, agent, other) pairs in "
+          f"{sum(1 for r in report['rollouts'] if r['pairs'])} of {len(report['rollouts'])} "
+          f"rollouts; {report['rollouts_with_new_collision']} rollouts with a pair the log "
+          "does not have")
+    for p in report["log"]:
+        print(f"  log      agent {p['agent']} x {p['other']}  steps {p['steps']}")
+    for k, p in rows:
+        tag = "" if not p["in_log"] else "  (also in the log)"
+        print(f"  rollout {k:2d} agent {p['agent']} x {p['other']}  steps {p['steps']}{tag}")
 
 
 def register(subparsers) -> None:
@@ -134,5 +156,8 @@ def register(subparsers) -> None:
                         "(2-3 min per scenario)")
     p.add_argument("--config", choices=CONFIGS, default="2024",
                    help="2024: leaderboard metric (pip 1.6.4 code); 2024_pip167; 2025")
+    p.add_argument("--collisions", action="store_true",
+                   help="also list, per rollout, which agent pairs collide and at which "
+                        "future steps (and whether the log has the same pair)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_run)
