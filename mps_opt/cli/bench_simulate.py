@@ -1,4 +1,6 @@
-"""``mps-opt bench simulate``: wall time of full closed-loop runs against scene size."""
+"""``mps-opt bench simulate``: wall time of full closed-loop runs against scene size, and
+formulations side by side: ``--formulation two_step,factorized`` runs each on every scene
+in one process, in turn, and reports each one's time as a ratio to the first."""
 
 from __future__ import annotations
 
@@ -7,10 +9,13 @@ import time
 
 
 def register(sub) -> None:
-    p = sub.add_parser("simulate", help="time full MPS runs per scenario (agents vs seconds)")
+    p = sub.add_parser("simulate", help="time full MPS runs per scenario (agents vs seconds); "
+                                        "several formulations side by side")
     p.add_argument("paths", nargs="*", metavar="PATH",
                    help="scenario files/directories (default: the bundled scenario)")
-    p.add_argument("--formulation", default="two_step")
+    p.add_argument("--formulation", default="two_step",
+                   help="a formulation, or several separated by commas (timed side by side; "
+                        "ratios to the first)")
     p.add_argument("--solver")
     p.add_argument("--proposal", default="lane_graph")
     p.add_argument("--rollouts", type=int, default=32)
@@ -27,41 +32,53 @@ def run(args) -> int:
     from mps_opt.sim.config import resolve_run_config
     from mps_opt.sim.loop import Simulator
 
-    config = resolve_run_config(
-        formulation=args.formulation, solver=args.solver, proposal=args.proposal,
-        sim={"rollouts": args.rollouts, "candidates": args.candidates,
-             "replan_every": args.replan_every},
-        overrides=parse_overrides(args.overrides))
-    sim = Simulator(config)
+    names = [n.strip() for n in args.formulation.split(",") if n.strip()]
+    sims = []
+    for name in names:
+        config = resolve_run_config(
+            formulation=name, solver=args.solver if len(names) == 1 else None,
+            proposal=args.proposal,
+            sim={"rollouts": args.rollouts, "candidates": args.candidates,
+                 "replan_every": args.replan_every},
+            overrides=parse_overrides(args.overrides))
+        sims.append((config, Simulator(config)))
     rows = []
     for f in scenario_files(args.paths or [str(BUNDLED_SCENARIO)]):
         for scenario in iter_scenarios(f):
-            t0, c0 = time.perf_counter(), time.process_time()
-            _, stats = sim.run(scenario)
-            row = {"scenario_id": scenario.scenario_id, "agents": stats.num_agents,
-                   "seconds": round(time.perf_counter() - t0, 3),
-                   "cpu_seconds": round(time.process_time() - c0, 3),
-                   "proposal_seconds": round(stats.seconds["proposal"], 3),
-                   "refine_seconds": round(stats.seconds["refine"], 3),
-                   "formulation": config.formulation["name"], "solver": config.solver["name"],
-                   "rollouts": config.sim.rollouts, "candidates": config.sim.candidates,
-                   "fallbacks": stats.fallbacks}
-            rows.append(row)
-            if args.json:
-                print(json.dumps(row), flush=True)
+            first = None
+            for config, sim in sims:
+                t0, c0 = time.perf_counter(), time.process_time()
+                _, stats = sim.run(scenario)
+                seconds = time.perf_counter() - t0
+                first = seconds if first is None else first
+                row = {"scenario_id": scenario.scenario_id, "agents": stats.num_agents,
+                       "seconds": round(seconds, 3),
+                       "cpu_seconds": round(time.process_time() - c0, 3),
+                       "proposal_seconds": round(stats.seconds["proposal"], 3),
+                       "refine_seconds": round(stats.seconds["refine"], 3),
+                       "score_seconds": round(stats.seconds.get("refine.score", 0.0), 3),
+                       "ratio": round(seconds / first, 3) if first else None,
+                       "formulation": config.formulation["name"], "solver": config.solver["name"],
+                       "rollouts": config.sim.rollouts, "candidates": config.sim.candidates,
+                       "fallbacks": stats.fallbacks}
+                rows.append(row)
+                if args.json:
+                    print(json.dumps(row), flush=True)
     if not args.json:
         from rich.console import Console
         from rich.table import Table
 
-        table = Table(title=f"mps-opt bench simulate: {config.formulation['name']} + "
-                            f"{config.solver['name']}, {config.proposal.name}, "
+        config = sims[0][0]
+        table = Table(title=f"mps-opt bench simulate: {', '.join(names)}, {config.proposal.name}, "
                             f"K={config.sim.rollouts} J={config.sim.candidates} "
                             f"R={config.sim.replan_every}")
-        for col in ("scenario", "agents", "seconds", "cpu s", "proposal s", "refine s"):
+        for col in ("scenario", "agents", "formulation", "seconds", "cpu s", "proposal s",
+                    "refine s", "score s", f"x {names[0]}"):
             table.add_column(col, justify="right")
         for r in sorted(rows, key=lambda r: r["agents"]):
-            table.add_row(r["scenario_id"], str(r["agents"]), f"{r['seconds']:.2f}",
-                          f"{r['cpu_seconds']:.2f}", f"{r['proposal_seconds']:.2f}",
-                          f"{r['refine_seconds']:.2f}")
+            table.add_row(r["scenario_id"], str(r["agents"]), r["formulation"],
+                          f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}",
+                          f"{r['proposal_seconds']:.2f}", f"{r['refine_seconds']:.2f}",
+                          f"{r['score_seconds']:.2f}", f"{r['ratio']:.2f}")
         Console().print(table)
     return 0
