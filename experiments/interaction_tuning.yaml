@@ -32,3 +32,16 @@ cells:
   - name: factorized-lane_graph
     formulation: factorized
     proposal: lane_graph
+  # variants tried on the tuning split (RESULTS.md has their numbers)
+  - name: factorized-lane_graph-prior3
+    formulation: factorized
+    proposal: lane_graph
+    set: {formulation.prior_weight: 3.0}
+  - name: factorized-lane_graph-mode
+    formulation: factorized
+    proposal: lane_graph
+    set: {formulation.sample_sweeps: 0}
+  - name: factorized-lane_graph-steps40
+    formulation: factorized
+    proposal: lane_graph
+    set: {formulation.pair_steps: 40}
