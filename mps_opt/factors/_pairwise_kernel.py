@@ -34,63 +34,69 @@ def _box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
     return best
 
 
-@numba.njit(cache=True, parallel=True, fastmath=False)
+@numba.njit(cache=True, parallel=True)
 def fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, table):
     """table[e, a, b] += v_im^2 + v_mi^2 over the near steps of edge e.
 
-    px, py, cs, sn: [K, N, F, M] positions and cos / sin of headings; valid [K, N, M];
-    agent [N, 4]: 1/sigma_l, 1/sigma_w, half length, half width; ek, ei, em [E]: rollout
-    and agents of each edge; ptr [E + 1], steps: the edge's near steps (CSR); thr2 [E]:
-    squared centre distance beyond which a pair has no energy; c2: cutoff^2.
+    px, py, cs, sn: [K, N, F, M] positions and cos / sin of headings (padding slots: NaN
+    positions); valid [K, N, M]; agent [N, 4]: 1/sigma_l, 1/sigma_w, half length, half
+    width; ek, ei, em [E]: rollout and agents of each edge; ptr [E + 1], steps: the edge's
+    near steps (CSR); thr2 [E]: squared centre distance beyond which a pair has no energy;
+    c2: cutoff^2. Each edge is summed by one thread in (step, a, b) order.
     """
     E = ek.shape[0]
     M = table.shape[1]
+    cut = np.sqrt(c2)
     for e in numba.prange(E):
         k, i, m = ek[e], ei[e], em[e]
         isl_i, isw_i, hl_i, hw_i = agent[i, 0], agent[i, 1], agent[i, 2], agent[i, 3]
         isl_m, isw_m, hl_m, hw_m = agent[m, 0], agent[m, 1], agent[m, 2], agent[m, 3]
         lim = thr2[e]
-        # whitened radius of the other's box (half diagonal), per direction
-        cut = np.sqrt(c2)
+        # exact skip per direction: the other's box lies within its half diagonal of its
+        # centre, so no box point is inside the cutoff if the whitened centre is farther
+        # than cutoff + that radius (whitened)
         r_m = np.sqrt(hl_m * hl_m + hw_m * hw_m) * max(isl_i, isw_i)
         r_i = np.sqrt(hl_i * hl_i + hw_i * hw_i) * max(isl_m, isw_m)
         cut_im = (cut + r_m) * (cut + r_m)
         cut_mi = (cut + r_i) * (cut + r_i)
-        vi = valid[k, i]
-        vm = valid[k, m]
         acc = table[e]
+        near_a = np.empty(M * M, np.int64)
+        near_b = np.empty(M * M, np.int64)
         for s in range(ptr[e], ptr[e + 1]):
             t = steps[s]
             xi, yi, ci, si = px[k, i, t], py[k, i, t], cs[k, i, t], sn[k, i, t]
             xm, ym, cm, sm = px[k, m, t], py[k, m, t], cs[k, m, t], sn[k, m, t]
+            # pass 1 (branch-free, vectorizes): the candidate pairs with close centres;
+            # NaN padding compares False
+            n = 0
             for a in range(M):
-                if not vi[a]:
-                    continue
                 xa = xi[a]
                 ya = yi[a]
                 for b in range(M):
                     dx = xm[b] - xa
                     dy = ym[b] - ya
-                    # padding slots hold NaN positions: the comparison is False for them
-                    if not (dx * dx + dy * dy < lim):
-                        continue
-                    w = 0.0
-                    # exact skip: m's box lies within r_m of its centre, so no box point is
-                    # inside i's cutoff when the whitened centre is farther than cut_im
-                    ux = (dx * ci[a] + dy * si[a]) * isl_i
-                    uy = (dy * ci[a] - dx * si[a]) * isw_i
-                    if ux * ux + uy * uy < cut_im:
-                        m2 = _box_min_m2(dx, dy, ci[a], si[a], cm[b], sm[b], isl_i, isw_i,
-                                         hl_m, hw_m)
-                        if m2 < c2:
-                            w += np.exp(-m2)
-                    ux = (dx * cm[b] + dy * sm[b]) * isl_m
-                    uy = (dy * cm[b] - dx * sm[b]) * isw_m
-                    if ux * ux + uy * uy < cut_mi:
-                        m2 = _box_min_m2(-dx, -dy, cm[b], sm[b], ci[a], si[a], isl_m, isw_m,
-                                         hl_i, hw_i)
-                        if m2 < c2:
-                            w += np.exp(-m2)
-                    if w == 0.0:
-                        continue
-                    acc[a, b] += np.float32(w)
+                    near_a[n] = a
+                    near_b[n] = b
+                    n += dx * dx + dy * dy < lim
+            # pass 2: the fields of those pairs, both directions
+            for q in range(n):
+                a = near_a[q]
+                b = near_b[q]
+                dx = xm[b] - xi[a]
+                dy = ym[b] - yi[a]
+                w = 0.0
+                ux = (dx * ci[a] + dy * si[a]) * isl_i
+                uy = (dy * ci[a] - dx * si[a]) * isw_i
+                if ux * ux + uy * uy < cut_im:
+                    m2 = _box_min_m2(dx, dy, ci[a], si[a], cm[b], sm[b], isl_i, isw_i,
+                                     hl_m, hw_m)
+                    if m2 < c2:
+                        w += np.exp(-m2)
+                ux = (dx * cm[b] + dy * sm[b]) * isl_m
+                uy = (dy * cm[b] - dx * sm[b]) * isw_m
+                if ux * ux + uy * uy < cut_mi:
+                    m2 = _box_min_m2(-dx, -dy, cm[b], sm[b], ci[a], si[a], isl_m, isw_m,
+                                     hl_i, hw_i)
+                    if m2 < c2:
+                        w += np.exp(-m2)
+                acc[a, b] += np.float32(w)
