@@ -173,7 +173,8 @@ def _tracks(path: Path, objects: list) -> tuple[Tracks, bool]:
         raise InputError(path, "object ids are not unique")
     # Sentinel positions mark unobserved steps even where 'valid' says otherwise.
     sentinel = np.isclose(x, SENTINEL) & np.isclose(y, SENTINEL)
-    valid &= ~sentinel & np.isfinite(x) & np.isfinite(y) & np.isfinite(head)
+    # a NaN at a step marked valid is an error (Tracks checks it), never a silent drop
+    valid &= ~sentinel
     degrees = _heading_in_degrees(head, valid, vx, vy)
     if degrees:
         head = np.deg2rad(head)
@@ -312,6 +313,13 @@ def load_json_scenario(path: str | os.PathLike) -> Scenario:
     """
     path = Path(path)
     data = _load(path)
+    try:
+        return _scenario(path, data)
+    except ValueError as e:  # a container's own checks (non-finite geometry, ...)
+        raise InputError(path, str(e)) from None
+
+
+def _scenario(path: Path, data: dict) -> Scenario:
     tracks, _ = _tracks(path, data["objects"])
     road_map = _road_map(path, data.get("roads"))
     lights = _traffic_lights(path, data.get("tl_states"), tracks.num_steps)

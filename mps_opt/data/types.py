@@ -18,6 +18,28 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+MAX_COORDINATE = 1.0e7  # m; no real map's world coordinates go beyond +-1e7 (UTM-sized)
+
+
+def check_points(points: np.ndarray, what: str, field_name: str = "points") -> None:
+    """ValueError naming ``what`` and the field if points [P, D] (m) hold a NaN/Inf or an
+    x/y beyond +-MAX_COORDINATE (corrupt geometry that the spatial indexes cannot use)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.size == 0:
+        return
+    p = p.reshape(len(p), -1)
+    bad = ~np.isfinite(p)
+    if bad.any():
+        v, c = np.argwhere(bad)[0]
+        raise ValueError(f"{what}: {field_name} has {p[v, c]} at vertex {v} "
+                         f"(coordinate {'xyz'[c] if c < 3 else c})")
+    far = np.abs(p[:, :2]) > MAX_COORDINATE
+    if far.any():
+        v, c = np.argwhere(far)[0]
+        raise ValueError(f"{what}: {field_name} {'xy'[c]} = {p[v, c]:.6g} m at vertex {v} is "
+                         f"beyond +-{MAX_COORDINATE:.0e} m (no real map has such coordinates)")
+
+
 class ObjectType(enum.IntEnum):
     """Track object types, numbered as in ``scenario_pb2.Track.ObjectType``."""
 
@@ -99,6 +121,16 @@ class Tracks:
                 raise ValueError(f"Tracks.{f} has shape {getattr(self, f).shape}, expected {shape}")
         if self.object_id.shape != shape[:1] or self.object_type.shape != shape[:1]:
             raise ValueError("Tracks.object_id / object_type must be [num_tracks]")
+        for f in self.STATE_FIELDS:
+            v = getattr(self, f)
+            bad = self.valid & ~np.isfinite(v)
+            if f in ("x", "y"):
+                bad |= self.valid & (np.abs(v) > MAX_COORDINATE)
+            if bad.any():
+                i, t = np.argwhere(bad)[0]
+                raise ValueError(f"object {int(self.object_id[i])}: {f} = {v[i, t]:.6g} at "
+                                 f"valid step {t} (not finite or beyond +-"
+                                 f"{MAX_COORDINATE:.0e} m)")
 
     @property
     def num_tracks(self) -> int:
@@ -186,6 +218,16 @@ class RoadMap:
     speed_bumps: tuple[Polyline, ...] = ()
     driveways: tuple[Polyline, ...] = ()
 
+    def __post_init__(self):
+        for group in dataclasses.fields(self):
+            kind = group.name[:-1]  # "road_edges" -> "road_edge"
+            for feature in getattr(self, group.name):
+                if isinstance(feature, StopSign):
+                    check_points(feature.position.reshape(1, -1),
+                                 f"{kind} feature {feature.id}", "position")
+                else:
+                    check_points(feature.points, f"{kind} feature {feature.id}")
+
     def counts(self) -> dict[str, int]:
         return {
             MapFeatureType.LANE.value: len(self.lanes),
@@ -226,6 +268,11 @@ class TrafficLights:
         _freeze_fields(
             self, {"lane_id": np.int64, "state": np.int8, "stop_point": np.float64, "valid": bool}
         )
+        bad = self.valid & ~np.isfinite(self.stop_point).all(-1)
+        if bad.any():
+            t, k = np.argwhere(bad)[0]
+            raise ValueError(f"traffic light of lane {int(self.lane_id[t, k])}: stop_point "
+                             f"is not finite at step {t}")
 
     @classmethod
     def empty(cls, num_steps: int) -> "TrafficLights":

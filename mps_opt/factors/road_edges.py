@@ -15,12 +15,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mps_opt.spatial import MAX_RESAMPLED_SEGMENT, OccupiedCells, segment_steps
+
 FAR = 1.0e7  # sentinel coordinate: every field is 0 there
 
 
 def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
     """[Q, 2] points along a polyline [P, 2] at equal arc-length steps of at most
-    ``spacing`` (m), both ends included. Repeated vertices are dropped."""
+    ``spacing`` (m), both ends included. Repeated vertices are dropped. If a segment is
+    longer than MAX_RESAMPLED_SEGMENT (corrupt geometry), each segment is resampled on its
+    own and that one contributes its end vertices only."""
     p = np.asarray(points, dtype=np.float64)[:, :2]
     if len(p) == 0:
         return np.zeros((0, 2))
@@ -30,8 +34,13 @@ def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
     if len(p) == 1:
         return p.copy()
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    n = max(int(np.ceil(s[-1] / spacing)), 1)
-    t = np.linspace(0.0, s[-1], n + 1)
+    if np.all(np.diff(s) <= MAX_RESAMPLED_SEGMENT):
+        n = max(int(np.ceil(s[-1] / spacing)), 1)
+        t = np.linspace(0.0, s[-1], n + 1)
+    else:
+        steps = segment_steps(np.diff(s), spacing)
+        t = np.concatenate([[0.0]] + [np.linspace(a, b, k + 1)[1:] for a, b, k
+                                      in zip(s[:-1], s[1:], steps)])
     return np.stack([np.interp(t, s, p[:, 0]), np.interp(t, s, p[:, 1])], -1)
 
 
@@ -47,9 +56,13 @@ class RoadEdgeIndex:
     """Road-edge points in a local frame with a cKDTree and a per-cell neighbor table.
 
     points: [Q, 2] (m, frame = world - origin). tree: cKDTree of points.
-    grid_origin: [2] lower-left corner of the grid; cell: cell size (m);
-    table: [Gx, Gy, k] int indices into ``padded`` ([Q + 1, 2], last row the sentinel).
-    table_xy: [Gx * Gy, k, 2] float32 the same points' coordinates (one gather per lookup).
+    grid_origin: [2] lower-left corner of the grid; cell: cell size (m).
+    occupied: the cells with a point within the search radius of their center (other
+    cells see only the sentinel); row u of the tables below is the cell occupied.keys[u].
+    table: [U, k] int indices into ``padded`` ([Q + 1, 2], last row the sentinel).
+    table_xy: [U, k, 2] float32 the same points' coordinates (one gather per lookup).
+    table_d0: [U] float32 distance of each cell center's nearest point.
+    Memory is O(Q * (radius / cell)^2), whatever the map's extent.
     """
 
     points: np.ndarray
@@ -57,21 +70,10 @@ class RoadEdgeIndex:
     tree: cKDTree | None
     grid_origin: np.ndarray
     cell: float
+    occupied: OccupiedCells
     table: np.ndarray
-    table_xy: np.ndarray | None = None
-    table_d0: np.ndarray | None = None  # [Gx * Gy] distance of the cell center's nearest point
-
-    def __post_init__(self):
-        if self.table_xy is None:
-            object.__setattr__(self, "table_xy", self.padded[self.table.reshape(
-                -1, self.table.shape[-1])])
-        if self.table_d0 is None:
-            Gx, Gy = self.table.shape[:2]
-            gx = self.grid_origin[0] + (np.arange(Gx) + 0.5) * self.cell
-            gy = self.grid_origin[1] + (np.arange(Gy) + 0.5) * self.cell
-            centers = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 1, 2)
-            d0 = np.sqrt(((self.table_xy - centers) ** 2).sum(-1)).min(-1)
-            object.__setattr__(self, "table_d0", d0.astype(np.float32))
+    table_xy: np.ndarray
+    table_d0: np.ndarray
 
     @classmethod
     def build(cls, points: np.ndarray, cell: float = 1.0, neighbors: int = 8,
@@ -82,45 +84,52 @@ class RoadEdgeIndex:
         Q = len(pts)
         padded = np.concatenate([pts, [[FAR, FAR]]]).astype(np.float32)
         if Q == 0:
-            return cls(pts, padded, None, np.zeros(2), cell,
-                       np.zeros((1, 1, neighbors), np.int32))
+            lo = np.zeros(2)
+            occ = OccupiedCells.from_keys(lo, cell, (1, 1), np.zeros(0, np.int64))
+            return cls(pts, padded, None, lo, cell, occ, np.zeros((0, neighbors), np.int32),
+                       np.zeros((0, neighbors, 2), np.float32), np.zeros(0, np.float32))
         lo = pts.min(0) - margin
         hi = pts.max(0) + margin
-        shape = np.ceil((hi - lo) / cell).astype(int) + 1
-        gx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
-        gy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
-        centers = np.stack(np.meshgrid(gx, gy, indexing="ij"), -1).reshape(-1, 2)
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / cell).astype(np.int64) + 1)
+        reach = radius + cell * 0.7072
+        occ = OccupiedCells.near(pts, lo, cell, shape, reach)
+        centers = occ.centers()
         tree = cKDTree(pts)
         k = min(neighbors, Q)
-        _, idx = tree.query(centers, k=k, distance_upper_bound=radius + cell * 0.7072,
-                            workers=2)
+        _, idx = tree.query(centers, k=k, distance_upper_bound=reach, workers=2)
         idx = np.asarray(idx).reshape(len(centers), k)
+        # cells with no point in reach hold only sentinels: drop them (same lookups)
+        keep = idx[:, 0] < Q
+        occ, centers, idx = occ.subset(keep), centers[keep], idx[keep]
         idx = np.where(idx >= Q, Q, idx)  # missing neighbors -> sentinel
         if k < neighbors:
             idx = np.concatenate([idx, np.full((len(idx), neighbors - k), Q)], 1)
-        table = idx.reshape(shape[0], shape[1], neighbors).astype(np.int32)
-        return cls(pts, padded, tree, lo, cell, table)
+        table = idx.astype(np.int32)
+        table_xy = padded[table]
+        d0 = np.sqrt(((table_xy - centers[:, None, :]) ** 2).sum(-1)).min(-1)
+        return cls(pts, padded, tree, lo, cell, occ, table, table_xy, d0.astype(np.float32))
 
     def cells(self, xy: np.ndarray) -> np.ndarray:
-        """[M] flat grid cell of states xy [M, 2]; -1 outside the grid."""
+        """[M] row (into the tables) of the cell of states xy [M, 2]; -1 where the cell
+        sees no point."""
         g = (np.asarray(xy, dtype=np.float32) - self.grid_origin.astype(np.float32)) \
             * np.float32(1.0 / self.cell)
-        g = np.floor(g, out=g)
-        Gx, Gy = self.table.shape[:2]
-        inside = (g[:, 0] >= 0) & (g[:, 0] < Gx) & (g[:, 1] >= 0) & (g[:, 1] < Gy)
-        flat = g[:, 0].astype(np.int32) * np.int32(Gy) + g[:, 1].astype(np.int32)
-        return np.where(inside, flat, -1)
+        return self.occupied.rows(np.floor(g, out=g))
 
     def lower_bound_distance(self, cells: np.ndarray) -> np.ndarray:
         """[M] a lower bound (m) on the distance from any point of each cell to its nearby
-        points (inf outside the grid)."""
+        points (inf where the cell sees no point)."""
+        if len(self.table_d0) == 0:
+            return np.full(np.shape(cells), np.float32(np.inf))
         d = self.table_d0[np.maximum(cells, 0)] - np.float32(self.cell * 0.70711)
         return np.where(cells >= 0, d, np.float32(np.inf))
 
     def nearby(self, xy: np.ndarray) -> np.ndarray:
         """[M, k, 2] nearby points (float32, frame) of states xy [M, 2] (the sentinel
-        outside the grid)."""
+        where the cell sees no point)."""
         c = self.cells(xy)
+        if len(self.table_xy) == 0:
+            return np.full((len(c), self.table.shape[1], 2), np.float32(FAR))
         out = self.table_xy[np.maximum(c, 0)]
         out[c < 0] = FAR
         return out

@@ -10,7 +10,9 @@ query each time is too slow, so the map is rasterized once per scenario: every c
 ``cell``-metre grid stores the segment nearest to its center (a cKDTree query over points
 resampled along the segments). A point then looks its segment up in O(1); the error of
 the choice is at most a cell diagonal, and the half-plane itself is computed exactly from
-the chosen segment.
+the chosen segment. Only the cells near a segment are stored (:class:`OccupiedCells`),
+and the resampling of a segment is capped (:func:`segment_steps`), so the memory is
+bounded by the number of map points, not by the map's extent.
 """
 
 from __future__ import annotations
@@ -19,12 +21,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mps_opt.spatial import OccupiedCells, segment_steps
+
 
 @dataclass(frozen=True)
 class RoadEdgeGrid:
     """start, end, normal: [S, 2] segment end points and left unit normals (m).
     origin: [2] lower-left corner of the grid; cell: cell size (m);
-    nearest: [GX, GY] segment index of each cell (-1: no segment within ``radius``)."""
+    occupied: the cells with a segment within ``radius + cell`` of their center;
+    nearest: [U] segment index of each occupied cell."""
 
     start: np.ndarray
     end: np.ndarray
@@ -32,6 +37,7 @@ class RoadEdgeGrid:
     origin: np.ndarray
     cell: float
     radius: float
+    occupied: OccupiedCells
     nearest: np.ndarray
 
     @property
@@ -42,12 +48,9 @@ class RoadEdgeGrid:
         """[...] nearest segment index of points [..., 2] (-1 where none is near)."""
         if self.num_segments == 0:
             return np.full(points.shape[:-1], -1, np.int64)
-        gx, gy = self.nearest.shape
-        i = np.floor((points[..., 0] - self.origin[0]) * (1.0 / self.cell)).astype(np.int64)
-        j = np.floor((points[..., 1] - self.origin[1]) * (1.0 / self.cell)).astype(np.int64)
-        inside = (i >= 0) & (i < gx) & (j >= 0) & (j < gy)
-        flat = np.where(inside, i * gy + j, 0)
-        return np.where(inside, self.nearest.reshape(-1)[flat], -1)
+        g = np.floor((points[..., :2] - self.origin) * (1.0 / self.cell))
+        row = self.occupied.rows(g.reshape(-1, 2)).reshape(points.shape[:-1])
+        return np.where(row >= 0, self.nearest[np.maximum(row, 0)], -1)
 
     def exact_half_planes(self, points: np.ndarray):
         """Like :meth:`half_planes` but with the exact nearest segment at any distance (a
@@ -122,7 +125,7 @@ def _dense_tree(grid: RoadEdgeGrid):
 
     d = grid.end - grid.start
     length = np.hypot(d[:, 0], d[:, 1])
-    per = np.maximum(np.ceil(length / 0.1).astype(int), 1)
+    per = segment_steps(length, 0.1)
     seg_id = np.repeat(np.arange(grid.num_segments), per + 1)
     frac = np.concatenate([np.linspace(0.0, 1.0, k + 1) for k in per])
     tree = cKDTree(grid.start[seg_id] + frac[:, None] * d[seg_id])
@@ -154,26 +157,25 @@ def road_edge_grid(road_map, cell: float = 1.0, radius: float = 5.0) -> RoadEdge
     length = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
     normal = np.stack([-d[:, 1], d[:, 0]], -1) / length[:, None]
     if len(start) == 0:
-        grid = RoadEdgeGrid(start, end, normal, np.zeros(2), cell, radius,
-                            np.full((1, 1), -1, np.int64))
+        occ = OccupiedCells.from_keys(np.zeros(2), cell, (1, 1), np.zeros(0, np.int64))
+        grid = RoadEdgeGrid(start, end, normal, np.zeros(2), cell, radius, occ,
+                            np.zeros(0, np.int64))
     else:
         from scipy.spatial import cKDTree
 
         # points every cell/4 along each segment, labelled with their segment
-        per = np.maximum(np.ceil(length / (0.25 * cell)).astype(int), 1)
+        per = segment_steps(length, 0.25 * cell)
         seg_id = np.repeat(np.arange(len(start)), per + 1)
         frac = np.concatenate([np.linspace(0.0, 1.0, k + 1) for k in per])
         pts = start[seg_id] + frac[:, None] * d[seg_id]
         lo = pts.min(0) - radius - cell
         hi = pts.max(0) + radius + cell
-        shape = np.ceil((hi - lo) / cell).astype(int)
-        cx = lo[0] + (np.arange(shape[0]) + 0.5) * cell
-        cy = lo[1] + (np.arange(shape[1]) + 0.5) * cell
-        centers = np.stack(np.meshgrid(cx, cy, indexing="ij"), -1).reshape(-1, 2)
-        dist, idx = cKDTree(pts).query(centers, distance_upper_bound=radius + cell)
-        nearest = np.where(np.isfinite(dist), seg_id[np.minimum(idx, len(pts) - 1)], -1)
-        grid = RoadEdgeGrid(start, end, normal, lo, cell, radius,
-                            nearest.reshape(shape).astype(np.int64))
+        shape = tuple(int(v) for v in np.ceil((hi - lo) / cell).astype(np.int64))
+        occ = OccupiedCells.near(pts, lo, cell, shape, radius + cell)
+        dist, idx = cKDTree(pts).query(occ.centers(), distance_upper_bound=radius + cell)
+        keep = np.isfinite(dist)  # a cell with no segment in reach is left out
+        grid = RoadEdgeGrid(start, end, normal, lo, cell, radius, occ.subset(keep),
+                            seg_id[idx[keep]].astype(np.int64))
     if len(_CACHE) > 8:
         _CACHE.clear()
     _CACHE[key] = (road_map, grid)

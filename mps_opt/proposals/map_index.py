@@ -19,6 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mps_opt.data.types import RoadMap, Scenario
+from mps_opt.spatial import segment_steps
 
 MPH_TO_MPS = 0.44704
 _CACHE_SIZE = 8
@@ -237,7 +238,7 @@ def build_map_index(road_map: RoadMap) -> MapIndex:
     if starts:
         es, ee = np.concatenate(starts), np.concatenate(ends)
         seg_len = np.linalg.norm(ee - es, axis=1)
-        n_sub = np.maximum(1, np.ceil(seg_len / 1.0)).astype(np.int64)
+        n_sub = segment_steps(seg_len, 1.0)
         seg_of = np.repeat(np.arange(len(es)), n_sub)
         frac = (np.arange(n_sub.sum()) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub) + 0.5)
         frac = frac / np.repeat(n_sub, n_sub)
