@@ -2,8 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (``--workers 0`` is a usage error, not 1)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 def register(sub) -> None:
@@ -33,7 +45,7 @@ def register(sub) -> None:
                         "formulation.weights.collision=2, proposal.options.noise=0.1")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--executor", choices=("local", "ray"), default="local")
-    p.add_argument("--workers", type=int, default=1,
+    p.add_argument("--workers", type=positive_int, default=1,
                    help="parallel scenario workers (processes or Ray CPUs)")
     p.add_argument("--ray-address", help="address of a running Ray cluster (default: start a "
                                          "local one)")
@@ -41,7 +53,7 @@ def register(sub) -> None:
                    help="recompute scenarios whose valid output already exists")
     p.add_argument("--submission", metavar="DIR",
                    help="also pack the challenge submission (shards + tar.gz) into DIR")
-    p.add_argument("--num-shards", type=int, default=1, help="submission shards")
+    p.add_argument("--num-shards", type=positive_int, default=1, help="submission shards")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
     p.set_defaults(func=run)
 
@@ -74,9 +86,13 @@ def run(args) -> int:
         _print_summary(summary, args.out)
     if summary["failed"]:
         for f in summary["failed"]:
-            print(f"mps-opt simulate: scenario {f.get('scenario_id') or f['path']} failed: "
-                  f"{f['error']}", file=sys.stderr)
-        return 1
+            if f.get("bad_input"):  # the reader's message names the file and record
+                print(f"mps-opt simulate: error: {f['error']}", file=sys.stderr)
+            else:
+                print(f"mps-opt simulate: scenario {f.get('scenario_id') or f['path']} "
+                      f"failed: {f['error']}", file=sys.stderr)
+        # bad input is exit 2 as everywhere; a scenario that failed while running, 1
+        return 2 if any(f.get("bad_input") for f in summary["failed"]) else 1
     return 0
 
 

@@ -6,6 +6,8 @@ import json
 import math
 import sys
 
+from mps_opt.cli.simulate import positive_int
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -19,7 +21,8 @@ def register(sub) -> None:
     p.add_argument("grid", metavar="GRID.yaml", help="the grid file (see experiments/*.yaml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--executor", choices=("local", "ray"), default="local")
-    p.add_argument("--workers", type=int, default=1, help="parallel scenario workers per cell")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="parallel scenario workers per cell")
     p.add_argument("--ray-address", help="address of a running Ray cluster")
     p.add_argument("--scenarios", nargs="+", metavar="PATH",
                    help="scenario files/directories, replacing the grid's list")

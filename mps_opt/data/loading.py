@@ -56,6 +56,10 @@ def iter_scenarios(path: str | os.PathLike) -> Iterator[Scenario]:
 def load_scenario(path: str | os.PathLike | None = None, index: int = 0) -> Scenario:
     """Load one scenario (the ``index``-th record of a TFRecord); the bundled one if None."""
     path = BUNDLED_SCENARIO if path is None else Path(path)
+    if _is_tfrecord(path) and not _is_json(path):  # seek to the record, decode it alone
+        from mps_opt.data.womd import load_tfrecord_scenario
+
+        return load_tfrecord_scenario(path, index)
     for k, scenario in enumerate(iter_scenarios(path)):
         if k == index:
             return scenario

@@ -30,15 +30,7 @@ def iter_records(path: str | os.PathLike, *, check_crc: bool = True) -> Iterator
     a truncated record, or a length/payload checksum mismatch.
     """
     path = Path(path)
-    try:
-        f = open(path, "rb")
-    except FileNotFoundError:
-        raise InputError(path, "no such file") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a directory, expected a TFRecord file") from None
-    except OSError as e:
-        raise InputError(path, f"cannot open: {e.strerror}") from None
-    with f:
+    with _open(path) as f:
         index = 0
         while True:
             header = f.read(12)
@@ -63,6 +55,83 @@ def iter_records(path: str | os.PathLike, *, check_crc: bool = True) -> Iterator
                 raise InputError(path, "corrupt record payload checksum", index)
             yield data
             index += 1
+
+
+_OFFSETS: dict[tuple, tuple[tuple[int, ...], InputError | None]] = {}
+
+
+def record_offsets(path: str | os.PathLike) -> tuple[tuple[int, ...], InputError | None]:
+    """(byte offsets of the records of a TFRecord file, the error of the first unreadable
+    record or None). Reads only the 12-byte headers (length and its checksum) and seeks
+    over the payloads: no payload is read or decoded. Cached per file (path, size,
+    modification time), so a worker indexes each shard once."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+    hit = _OFFSETS.get(key)
+    if hit is not None:
+        return hit
+    offsets: list[int] = []
+    error = None
+    with _open(path) as f:
+        pos = 0
+        while pos < st.st_size:
+            f.seek(pos)
+            header = f.read(12)
+            index = len(offsets)
+            if len(header) < 12:
+                error = InputError(path, "truncated record header", index)
+                break
+            (length,) = struct.unpack("<Q", header[:8])
+            if masked_crc32c(header[:8]) != struct.unpack("<I", header[8:])[0]:
+                hint = " (not a TFRecord file?)" if index == 0 else ""
+                error = InputError(path, f"corrupt record length checksum{hint}", index)
+                break
+            if pos + 16 + length > st.st_size:
+                error = InputError(path, "truncated record", index)
+                break
+            offsets.append(pos)
+            pos += 16 + length
+    if not offsets and error is None:
+        error = InputError(path, "empty file, expected a TFRecord")
+    if len(_OFFSETS) > 64:
+        _OFFSETS.clear()
+    _OFFSETS[key] = (tuple(offsets), error)
+    return _OFFSETS[key]
+
+
+def read_record(path: str | os.PathLike, index: int) -> bytes:
+    """The payload of record ``index`` of a TFRecord file (checksums checked), by seeking
+    to it through :func:`record_offsets`: O(1) records read, whatever the index."""
+    offsets, error = record_offsets(path)
+    if index >= len(offsets):
+        if error is not None:  # records after a broken one cannot be located
+            raise error
+        raise InputError(path, f"has no scenario at record {index} ({len(offsets)} records)")
+    with _open(Path(path)) as f:
+        f.seek(offsets[index])
+        (length,) = struct.unpack("<Q", f.read(12)[:8])  # its checksum was checked
+        data = f.read(length)
+        footer = f.read(4)
+    if len(data) < length or len(footer) < 4:
+        raise InputError(path, "truncated record", index)
+    if masked_crc32c(data) != struct.unpack("<I", footer)[0]:
+        raise InputError(path, "corrupt record payload checksum", index)
+    return data
+
+
+def _open(path: Path):
+    try:
+        return open(path, "rb")
+    except FileNotFoundError:
+        raise InputError(path, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a directory, expected a TFRecord file") from None
+    except OSError as e:
+        raise InputError(path, f"cannot open: {e.strerror}") from None
 
 
 def encode_record(data: bytes) -> bytes:

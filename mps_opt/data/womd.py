@@ -206,19 +206,42 @@ def scenario_to_proto(scenario: Scenario):
 
 def iter_scenario_protos(path: str | os.PathLike) -> Iterator:
     """Yield ``scenario_pb2.Scenario`` protos of a TFRecord file, with clear errors."""
+    _protos()  # the missing-package error before any record is read
+    for index, payload in enumerate(iter_records(path)):
+        yield _parse(path, index, payload)
+
+
+def _parse(path, index: int, payload: bytes):
     from google.protobuf.message import DecodeError
 
-    scenario_pb2 = _protos()
-    for index, payload in enumerate(iter_records(path)):
-        proto = scenario_pb2.Scenario()
-        try:
-            proto.ParseFromString(payload)
-        except DecodeError:
-            raise InputError(path, "record is not a Scenario proto", index) from None
-        if not proto.scenario_id or not proto.timestamps_seconds:
-            raise InputError(path, "record is not a Scenario proto (no scenario_id or "
-                                   "timestamps)", index)
-        yield proto
+    proto = _protos().Scenario()
+    try:
+        proto.ParseFromString(payload)
+    except DecodeError:
+        raise InputError(path, "record is not a Scenario proto", index) from None
+    if not proto.scenario_id or not proto.timestamps_seconds:
+        raise InputError(path, "record is not a Scenario proto (no scenario_id or "
+                               "timestamps)", index)
+    return proto
+
+
+def load_tfrecord_scenario(path: str | os.PathLike, index: int) -> Scenario:
+    """The scenario of record ``index`` alone: the file's record offsets are indexed once
+    (:func:`record_offsets`), then only this record is read and decoded."""
+    from mps_opt.data.tfrecord import read_record
+
+    proto = _parse(path, index, read_record(path, index))
+    try:
+        return scenario_from_proto(proto, source=f"{path}")
+    except (ValueError, IndexError) as e:
+        raise InputError(path, f"invalid Scenario: {e}", index) from None
+
+
+def record_scenario_id(path: str | os.PathLike, index: int) -> str:
+    """The scenario id of record ``index`` (the proto is decoded, not converted)."""
+    from mps_opt.data.tfrecord import read_record
+
+    return _parse(path, index, read_record(path, index)).scenario_id
 
 
 def iter_tfrecord_scenarios(path: str | os.PathLike) -> Iterator[Scenario]:

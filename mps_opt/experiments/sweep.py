@@ -10,7 +10,9 @@ Layout of the output directory::
     DIR/results.csv, results.md, plots/ tables and plots (mps_opt.experiments.tables/plots)
 
 Resumable: run_many skips scenarios with valid outputs and scoring reuses a metrics file
-whose recorded rollouts hash matches. Results depend only on the grid (seeds in it).
+whose recorded rollouts hash matches. A cell directory holding outputs of another config
+is an error before any cell runs (``--no-resume`` or another ``--out``). Results depend
+only on the grid (seeds in it).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Callable, Iterable
 
 from mps_opt.errors import ConfigError
 from mps_opt.experiments.grid import Cell, Grid
+from mps_opt.sim.runner import config_changes  # noqa: F401  (part of this module's API)
 
 
 @dataclass(frozen=True)
@@ -135,33 +138,6 @@ def score_cell(cell_dir: Path, jobs, scenarios: _ScenarioCache, metrics_config: 
     return out, computed
 
 
-def _flatten(d, prefix: str = "") -> dict[str, object]:
-    out: dict[str, object] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def config_changes(cell_dir: Path, config) -> list[str]:
-    """Dotted keys where ``cell_dir/config.yaml`` (from an earlier run) differs from
-    ``config``; empty when there is no earlier config."""
-    import yaml
-
-    path = cell_dir / "config.yaml"
-    if not path.exists():
-        return []
-    try:
-        old = _flatten(yaml.safe_load(path.read_text()) or {})
-    except yaml.YAMLError:
-        return ["config.yaml (unreadable)"]
-    new = _flatten(config.model_dump(mode="json"))
-    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-
-
 def grid_to_dict(grid: Grid, scenario_paths: Iterable[Path], metrics_config: str) -> dict:
     return {
         "name": grid.name,
@@ -204,6 +180,13 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, executor: str = "local"
     from mps_opt.experiments.grid import check_cells
 
     check_cells(grid, selected)  # every selected cell resolves before any work starts
+    from mps_opt.sim.runner import check_config, check_resumable
+
+    for cell in selected:  # ... builds, and can resume its directory
+        config = cell.resolve(grid.base)
+        check_config(config)
+        if resume:
+            check_resumable(Path(out_dir) / cell.name, config)
     say = log or (lambda msg: None)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -217,10 +200,6 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, executor: str = "local"
         cell_dir = out / cell.name
         t0 = time.perf_counter()
         say(f"[{i + 1}/{len(selected)}] {cell.name}: simulate {len(jobs)} scenario(s)")
-        changed = config_changes(cell_dir, config) if resume else []
-        if changed:
-            say(f"    warning: {cell.name}: existing outputs were made with another config "
-                f"(differs at {', '.join(changed[:5])}); they are reused (--no-resume to redo)")
         summary = run_many(paths, config, cell_dir, executor=executor, workers=workers,
                            ray_address=ray_address, resume=resume, progress=progress)
         metrics, computed = score_cell(cell_dir, jobs, cache, mcfg, resume=resume)

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mps_opt.errors import ConfigError
 
@@ -28,7 +28,8 @@ SECTIONS = ("sim", "proposal", "formulation", "solver", "submission")
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: ``sim.rollouts=true`` or ``rollouts: "3"`` is an error, not 1 or 3
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class SimConfig(_Strict):
@@ -61,6 +62,13 @@ class SimConfig(_Strict):
     seed: int = 0
     ego_policy: Literal["joint", "mps", "log_replay", "constant_velocity"] = "joint"
     min_speed: float = Field(0.5, ge=0)
+
+    @model_validator(mode="after")
+    def _plan_covers_execution(self):
+        if self.horizon < self.replan_every:
+            raise ValueError(f"horizon ({self.horizon}) must be at least replan_every "
+                             f"({self.replan_every}): each plan executes replan_every steps")
+        return self
 
 
 class ProposalConfig(_Strict):
@@ -151,7 +159,8 @@ def _validate_section(model: type[BaseModel], data: Any, where: str, section: st
     except ValidationError as e:
         err = e.errors()[0]
         key = ".".join([section] + [str(x) for x in err["loc"]])
-        raise ConfigError(f"{where}: key {key!r}: {err['msg']}") from None
+        msg = err["msg"].removeprefix("Value error, ")
+        raise ConfigError(f"{where}: key {key!r}: {msg}") from None
 
 
 def resolve_run_config(

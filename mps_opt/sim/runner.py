@@ -6,15 +6,24 @@ Outputs in ``out_dir``:
   ``config.yaml``                      the fully resolved RunConfig
   ``run.json``                         per-scenario stats, totals, failures, seed
 
-Resumable: a scenario whose rollouts file exists and passes validation is skipped. A
-failing scenario is reported in run.json and the others finish. Results depend only on
+Resumable: a scenario whose rollouts file exists and passes validation, beside a readable
+stats file made with the same config, is skipped. Each stats file holds the fingerprint of
+the config (and package version) that made it: resuming into a directory with outputs of
+another config is an error before anything runs (``--no-resume`` or another ``--out``).
+A failing scenario is reported in run.json and the others finish. Results depend only on
 the config (seeds come from (seed, scenario id)), never on the executor or worker count.
+
+Before any scenario runs, the config is checked by building the proposal model and the
+formulation once (names, options, formulation/solver pairing), and the inputs are checked
+for one scenario id given twice.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import signal
 import time
 import traceback
 from collections import Counter
@@ -22,8 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from mps_opt.errors import ConfigError, MpsOptError
+from mps_opt.errors import ConfigError, InputError, MpsOptError
 from mps_opt.sim.config import RunConfig
+
+FINGERPRINT_KEY = "config_fingerprint"
 
 
 @dataclass(frozen=True)
@@ -44,23 +55,18 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 def list_jobs(paths: Iterable[str | os.PathLike]) -> list[Job]:
     """Expand files/directories into jobs, one per scenario record."""
-    from mps_opt.data.loading import _is_json, scenario_files
-    from mps_opt.data.tfrecord import iter_records
+    from mps_opt.data.loading import _is_tfrecord, scenario_files
+    from mps_opt.data.tfrecord import record_offsets
 
     jobs = []
     for f in scenario_files(list(paths)):
-        if _is_json(f):
+        if not _is_tfrecord(f):
             jobs.append(Job(str(f), 0))
         else:
             # A corrupt record becomes a job that fails with the reader's error; the
             # records before it and the other files still run.
-            n, broken = 0, False
-            try:
-                for _ in iter_records(f):
-                    n += 1
-            except MpsOptError:
-                broken = True
-            jobs.extend(Job(str(f), i) for i in range(n + broken))
+            offsets, error = record_offsets(f)
+            jobs.extend(Job(str(f), i) for i in range(len(offsets) + (error is not None)))
     return jobs
 
 
@@ -68,18 +74,152 @@ def rollouts_path(out_dir: Path, scenario_id: str) -> Path:
     return out_dir / f"{scenario_id}.rollouts.binproto"
 
 
-def existing_output_ok(out_dir: Path, scenario, config: RunConfig) -> bool:
+def stats_path(out_dir: Path, scenario_id: str) -> Path:
+    return out_dir / f"{scenario_id}.stats.json"
+
+
+def config_fingerprint(config: RunConfig) -> str:
+    """What the outputs of a run depend on: the resolved config (less the submission
+    metadata, which no rollout depends on) and the package version, hashed."""
+    from mps_opt import __version__
+
+    data = config.model_dump(mode="json")
+    data.pop("submission", None)
+    blob = json.dumps({"config": data, "version": __version__}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def read_stats(path: Path) -> dict | None:
+    """A scenario's stats file, or None where it is missing or unreadable (a corrupt
+    file means the scenario is recomputed)."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    return data if isinstance(data, dict) else None
+
+
+def _flatten(d, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def config_changes(out_dir: Path, config: RunConfig) -> list[str]:
+    """Dotted keys where ``out_dir/config.yaml`` (from an earlier run) differs from
+    ``config``; empty when there is no earlier config."""
+    import yaml
+
+    path = Path(out_dir) / "config.yaml"
+    if not path.exists():
+        return []
+    try:
+        old = _flatten(yaml.safe_load(path.read_text()) or {})
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return ["config.yaml (unreadable)"]
+    new = _flatten(config.model_dump(mode="json"))
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
+def check_resumable(out_dir: str | os.PathLike, config: RunConfig) -> None:
+    """ConfigError if ``out_dir`` holds a scenario output made with another config (or
+    by a version of the package that did not record it): resuming would mix them."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        return
+    want = config_fingerprint(config)
+    for path in sorted(out.glob("*.stats.json")):
+        stats = read_stats(path)
+        if stats is None:
+            continue  # unreadable: that scenario is recomputed
+        if stats.get(FINGERPRINT_KEY) != want:
+            changed = [k for k in config_changes(out, config) if not k.startswith("submission.")]
+            why = f"differs at {', '.join(changed[:4])}" if changed else "another config"
+            raise ConfigError(f"{out}: holds outputs of another config ({path.name}: {why}); "
+                              f"use --no-resume to recompute them, or another --out")
+
+
+def existing_output_ok(out_dir: Path, scenario, config: RunConfig) -> dict | None:
+    """The stats of a scenario's finished output, or None where it must be (re)computed:
+    no rollouts, rollouts that fail validation, a missing or unreadable stats file, or a
+    stats file of another config."""
     from mps_opt.rollouts import read_rollouts, validate_rollouts
 
     path = rollouts_path(out_dir, scenario.scenario_id)
     if not path.exists():
-        return False
+        return None
+    stats = read_stats(stats_path(out_dir, scenario.scenario_id))
+    if stats is None or stats.get(FINGERPRINT_KEY) != config_fingerprint(config):
+        return None
     try:
         validate_rollouts(read_rollouts(path), scenario, num_rollouts=config.sim.rollouts,
                           num_steps=config.sim.steps)
     except MpsOptError:
-        return False
-    return (out_dir / f"{scenario.scenario_id}.stats.json").exists()
+        return None
+    return stats
+
+
+def check_config(config: RunConfig) -> None:
+    """Build the proposal model and the formulation once, as every scenario would: an
+    unknown name, a bad option or a formulation/solver mismatch is one ConfigError here,
+    not a failure per scenario. Works through the registries, for any formulation or
+    proposal model they know."""
+    from mps_opt.sim.loop import Simulator
+
+    try:
+        Simulator(config)
+    except MpsOptError:
+        raise
+    except Exception as e:  # a plug-in's or a backend's own complaint
+        raise ConfigError(f"config: formulation {config.formulation.get('name')!r}, solver "
+                          f"{config.solver.get('name')!r}, proposal {config.proposal.name!r}: "
+                          f"{type(e).__name__}: {e}") from None
+
+
+def job_scenario_id(job: Job) -> str:
+    """The scenario id of a job's record, read without building the scenario where the
+    format allows it (a TFRecord's proto)."""
+    from mps_opt.data.loading import _is_tfrecord, load_scenario
+
+    if _is_tfrecord(Path(job.path)):
+        from mps_opt.data.womd import record_scenario_id
+
+        return record_scenario_id(job.path, job.index)
+    return load_scenario(job.path, job.index).scenario_id
+
+
+def check_unique_ids(jobs: list[Job]) -> None:
+    """InputError naming both files if two inputs hold one scenario id (their outputs
+    would overwrite each other). Records that cannot be read are left to their job."""
+    seen: dict[str, Job] = {}
+    for job in jobs:
+        if job.group not in (None, 0):
+            continue
+        try:
+            sid = job_scenario_id(job)
+        except MpsOptError:
+            continue
+        first = seen.setdefault(sid, job)
+        if first is not job:
+            raise InputError(job.path, f"scenario id {sid!r} is also in {_where(first)}; "
+                                       "each scenario may be given once", _record(job))
+
+
+def _record(job: Job) -> int | None:
+    """The record index to name in messages (TFRecords only: a JSON holds one)."""
+    from mps_opt.data.loading import _is_tfrecord
+
+    return job.index if _is_tfrecord(Path(job.path)) else None
+
+
+def _where(job: Job) -> str:
+    rec = _record(job)
+    return job.path if rec is None else f"{job.path} (record {rec})"
 
 
 def run_job(job: Job, config_dict: dict, out_dir: str, resume: bool = True) -> dict:
@@ -91,21 +231,24 @@ def run_job(job: Job, config_dict: dict, out_dir: str, resume: bool = True) -> d
     out = Path(out_dir)
     record = {"path": job.path, "index": job.index}
     try:
-        scenario = load_scenario(job.path, job.index)
+        try:
+            scenario = load_scenario(job.path, job.index)
+        except MpsOptError as e:  # bad input: the CLI exits 2 once the others are done
+            return {**record, "status": "failed", "error": str(e), "bad_input": True}
         record["scenario_id"] = scenario.scenario_id
         config = RunConfig.model_validate(config_dict)
-        if resume and existing_output_ok(out, scenario, config):
-            stats = json.loads((out / f"{scenario.scenario_id}.stats.json").read_text())
-            return {**record, "status": "skipped", "stats": stats}
+        fingerprint = config_fingerprint(config)
+        done = existing_output_ok(out, scenario, config) if resume else None
+        if done is not None:
+            return {**record, "status": "skipped", "stats": done}
         if job.group is not None:
             rollouts, stats = Simulator(config).run(scenario, groups=[job.group])
             _write_part(out, scenario.scenario_id, job.group, rollouts, stats.to_dict())
             return {**record, "status": "part", "group": job.group}
         rollouts, stats = Simulator(config).run(scenario)
         write_rollouts(rollouts_path(out, scenario.scenario_id), rollouts)
-        stats_d = stats.to_dict()
-        _atomic_write_text(out / f"{scenario.scenario_id}.stats.json",
-                           json.dumps(stats_d, indent=1))
+        stats_d = {**stats.to_dict(), FINGERPRINT_KEY: fingerprint}
+        _atomic_write_text(stats_path(out, scenario.scenario_id), json.dumps(stats_d, indent=1))
         return {**record, "status": "done", "stats": stats_d}
     except MpsOptError as e:
         return {**record, "status": "failed", "error": str(e)}
@@ -129,7 +272,8 @@ def _write_part(out: Path, scenario_id: str, group: int, rollouts, stats: dict) 
     os.replace(tmp, path)
 
 
-def _merge_parts(out: Path, scenario_id: str, num_groups: int, record: dict) -> dict:
+def _merge_parts(out: Path, scenario_id: str, num_groups: int, record: dict,
+                 fingerprint: str) -> dict:
     """Join a scenario's rollout groups (in group order) into its rollouts file."""
     import numpy as np
 
@@ -148,14 +292,15 @@ def _merge_parts(out: Path, scenario_id: str, num_groups: int, record: dict) -> 
     for key in ("fallbacks", "replans", "num_errors"):
         merged[key] = sum(st[key] for st in stats)
     merged["errors"] = [e for st in stats for e in st["errors"]][:20]
+    merged[FINGERPRINT_KEY] = fingerprint
     write_rollouts(rollouts_path(out, scenario_id), rollouts)
-    _atomic_write_text(out / f"{scenario_id}.stats.json", json.dumps(merged, indent=1))
+    _atomic_write_text(stats_path(out, scenario_id), json.dumps(merged, indent=1))
     for g in range(num_groups):
         _part_path(out, scenario_id, g).unlink()
     return {**record, "status": "done", "stats": merged}
 
 
-def _collect(records: list[dict], out: Path, num_groups: int) -> list[dict]:
+def _collect(records: list[dict], out: Path, num_groups: int, fingerprint: str) -> list[dict]:
     """One record per scenario: merge the group parts of split scenarios."""
     by_key: dict[tuple, list[dict]] = {}
     for r in records:
@@ -172,7 +317,8 @@ def _collect(records: list[dict], out: Path, num_groups: int) -> list[dict]:
             merged.append(recs[0])
         else:
             merged.append(_merge_parts(out, recs[0]["scenario_id"], num_groups,
-                                       {k: recs[0][k] for k in ("path", "index", "scenario_id")}))
+                                       {k: recs[0][k] for k in ("path", "index", "scenario_id")},
+                                       fingerprint))
     return merged
 
 
@@ -188,12 +334,14 @@ def _summarize(config: RunConfig, records: list[dict], seconds: float, executor:
             fallbacks += st["fallbacks"]
     return {
         "seed": config.sim.seed,
+        FINGERPRINT_KEY: config_fingerprint(config),
         "executor": executor,
         "wall_seconds": round(seconds, 3),
         "num_scenarios": len(records),
         "done": sum(r["status"] == "done" for r in records),
         "skipped": sum(r["status"] == "skipped" for r in records),
-        "failed": [{k: r.get(k) for k in ("path", "index", "scenario_id", "error")}
+        "failed": [{k: r.get(k) for k in ("path", "index", "scenario_id", "error", "bad_input")
+                    if k != "bad_input" or r.get(k)}
                    for r in records if r["status"] == "failed"],
         "seconds": {k: round(v, 4) for k, v in sorted(totals.items())},
         "status_counts": dict(sorted(statuses.items())),
@@ -207,10 +355,23 @@ def run_many(paths: Iterable[str | os.PathLike], config: RunConfig, out_dir: str
              *, executor: str = "local", workers: int | None = None,
              ray_address: str | None = None, resume: bool = True,
              progress: bool = False) -> dict:
-    """Simulate every scenario of ``paths`` into ``out_dir``; return the run summary."""
+    """Simulate every scenario of ``paths`` into ``out_dir``; return the run summary.
+
+    Raises ConfigError / InputError before any scenario runs for: a bad worker count, a
+    config the registries cannot build, outputs of another config in ``out_dir`` (when
+    resuming), an ``out_dir`` that is a file, and one scenario id in two inputs."""
+    if workers is not None and (not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers: expected an integer >= 1, got {workers!r}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a directory (--out names the output "
+                              "directory)")
+    check_config(config)
+    if resume:
+        check_resumable(out, config)
     jobs = list_jobs(paths)
+    check_unique_ids(jobs)
+    out.mkdir(parents=True, exist_ok=True)
     from mps_opt.sim.loop import rollout_groups
 
     num_groups = len(rollout_groups(config.sim.rollouts, config.sim.rollout_group))
@@ -226,7 +387,7 @@ def run_many(paths: Iterable[str | os.PathLike], config: RunConfig, out_dir: str
         records = _run_ray(jobs, cfg, str(out), workers, ray_address, resume, progress)
     else:
         raise ConfigError(f"unknown executor {executor!r}; known: local, ray")
-    records = _collect(records, out, num_groups)
+    records = _collect(records, out, num_groups, config_fingerprint(config))
     summary = _summarize(config, records, time.perf_counter() - t0, executor)
     _atomic_write_text(out / "run.json", json.dumps(summary, indent=1))
     return summary
@@ -257,13 +418,32 @@ def _run_local(jobs, cfg, out, workers, resume, progress) -> list[dict]:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                       initializer=_ignore_sigint)
+            try:
                 futs = {pool.submit(run_job, job, cfg, out, resume): i for i, job in enumerate(jobs)}
                 for fut in as_completed(futs):
                     records[futs[fut]] = fut.result()
                     if bar:
                         bar.advance(task)
+            except KeyboardInterrupt:
+                # Ctrl-C: the workers ignore it (no traceback from each); stop them here.
+                # Finished outputs were written atomically and stay.
+                _stop_pool(pool)
+                raise
+            pool.shutdown()
     return records  # type: ignore[return-value]
+
+
+def _ignore_sigint() -> None:
+    """Worker initializer: the terminal's Ctrl-C goes to the parent alone."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_pool(pool) -> None:
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_ray(jobs, cfg, out, workers, address, resume, progress) -> list[dict]:
