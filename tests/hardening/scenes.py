@@ -43,3 +43,17 @@ def proto_of(scenario):
     from mps_opt.data.womd import scenario_to_proto
 
     return scenario_to_proto(scenario)
+
+
+SMALL = ["--rollouts", "1", "--candidates", "3", "--horizon", "10", "--set", "sim.steps=10",
+         "--proposal", "constant_velocity"]  # a closed loop of a second or two per scene
+
+
+def shard(path: Path, n: int) -> Path:
+    """A TFRecord of ``n`` copies of the bundled scenario, with ids s000, s001, ..."""
+    proto = proto_of(real())
+    payloads = []
+    for i in range(n):
+        proto.scenario_id = f"s{i:03d}"
+        payloads.append(proto.SerializeToString())
+    return write_records(path, payloads)
