@@ -25,3 +25,4 @@ refine_top: 1
 smooth_max_temperature: 0.05
 pair_buffer: 2.0       # m added to the reach of pairs / edge points chosen at the warm start
 max_cpu_time: 10.0     # s per candidate
+on_max_iterations: use  # a solve stopped by max_iter / max_cpu_time: its iterate is used, or "fallback"

@@ -14,5 +14,6 @@ threads: 1
 max_bandwidth: 48
 fallback: clarabel
 retry_failed: true
+on_max_iterations: fallback   # items at max_iter: re-solved by the fallback (counted), or "use": returned as is
 regularization: 1.0e-12
 refinement: 0      # iterative-refinement rounds per Newton solve (0: same answers, measured)

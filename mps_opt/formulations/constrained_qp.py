@@ -179,18 +179,20 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
             np.asarray(batch.anchors, np.float64).reshape(-1, F, 2)[idx],
             np.asarray(batch.goals, np.float64).reshape(-1, 2)[idx], c[idx],
             batch_weights(cfg), sides=cfg.limits.polygon_sides, initial=X0[idx], **sub)
-        sol, st, iterations = _solve_screened(cfg, backend, qp, v, idx, c[idx], sub, batch.dt)
+        sol, st, iterations, resolved = _solve_screened(cfg, backend, qp, v, idx, c[idx], sub,
+                                                        batch.dt)
         good = np.array([SolveStatus(s).ok for s in st], bool)
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
-        fallbacks = int((~good).sum())
+        fallbacks = int((~good).sum()) + sum(resolved.values())
         counts.update(SolveStatus(s).value for s in st)
+        counts.update(resolved)  # solves the backend handed to its own fallback
     return states.reshape(K, J, N, F, 4), counts, fallbacks, iterations, len(idx)
 
 
 def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub, dt):
     """Solve the QPs of the trajectories ``idx`` -> (solution [B, F, 4], statuses [B],
-    iterations).
+    iterations, re-solves: the counts of the backends' ``extras["resolved"]``).
 
     With ``screen_families`` the trajectories whose unconstrained optimum violates the
     most common set of row families (speed, acceleration, road edge; on the real scene:
@@ -202,7 +204,9 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
     S = cfg.limits.polygon_sides
     if not (cfg.screen and cfg.screen_families) or v is None:
         res = backend.solve(qp)
-        return np.asarray(res.solution), np.asarray(res.statuses).reshape(-1), res.iterations
+        return (np.asarray(res.solution), np.asarray(res.statuses).reshape(-1), res.iterations,
+                Counter(res.extras.get("resolved", {})))
+    resolved: Counter = Counter()
     B = len(idx)
     fam = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
     sol = np.zeros((B, F, 4))
@@ -219,6 +223,7 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
     if len(first):
         rows = family_rows(F, S, [f for i, f in enumerate(FAMILIES) if common >> i & 1])
         res = backend.solve(select_rows(_take(qp, first), rows))
+        resolved.update(res.extras.get("resolved", {}))
         sol[first] = np.asarray(res.solution)
         st[first] = list(np.asarray(res.statuses).reshape(-1))
         iterations = res.iterations
@@ -228,10 +233,11 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
         rest = np.concatenate([rest, first[bind]])  # a dropped family binds
     if len(rest):
         res = backend.solve(_take(qp, rest))
+        resolved.update(res.extras.get("resolved", {}))
         sol[rest] = np.asarray(res.solution)
         st[rest] = list(np.asarray(res.statuses).reshape(-1))
         iterations = max(iterations, res.iterations)
-    return sol, st, iterations
+    return sol, st, iterations, resolved
 
 
 def _take(qp, rows):

@@ -16,6 +16,8 @@ whose refined energy is higher than the warm start's, keeps the two_step states
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -34,6 +36,9 @@ class NLPConfig(FormulationConfig):
     smooth_max_temperature: float = Field(0.05, gt=0)
     pair_buffer: float = Field(2.0, ge=0)  # m added to the pair / edge-point reach
     max_cpu_time: float = Field(10.0, gt=0)  # s per candidate (IPOPT max_cpu_time)
+    # an NLP stopped by max_iter / max_cpu_time: its iterate is used (when it does not
+    # raise the exact energy), or the candidate falls back to its smoothed warm start
+    on_max_iterations: Literal["use", "fallback"] = "use"
 
 
 def candidate_nlp(cfg: NLPConfig, batch, scenario, scorer, X0, k: int, j: int) -> TrajectoryNLP:
@@ -106,9 +111,9 @@ class NLP:
             nlp = candidate_nlp(cfg, batch, history.scenario, scorer, X0, k, j)
             res = self.backend.solve(nlp, max_cpu_time=cfg.max_cpu_time)
             X = np.asarray(res.solution)
-            usable = res.status in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE,
-                                    SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT) \
-                and np.isfinite(X).all()
+            stopped = res.status in (SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT)
+            usable = (res.status in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
+                      or (stopped and cfg.on_max_iterations == "use")) and np.isfinite(X).all()
             info = {"iterations": res.iterations, "seconds": res.seconds,
                     "status": res.status.value, **{k2: v for k2, v in res.extras.items()
                                                    if isinstance(v, (int, float))}}

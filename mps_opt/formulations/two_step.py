@@ -95,8 +95,11 @@ class TwoStep:
         t1 = time.perf_counter()
         res = self.smooth(batch)
         states = np.asarray(res.solution)
+        non_finite = 0
         if not np.isfinite(states).all():  # a failed backend: fall back to the anchors
             fd = batch.finite_difference_states()
+            # counted, whatever status the backend gave them
+            non_finite = int((~np.isfinite(states).all((-1, -2)) & batch.present[:, None]).sum())
             states = np.where(np.isfinite(states), states, fd)
         t2 = time.perf_counter()
         totals, _ = self.scorer.energies(states, batch, history.scenario)
@@ -109,7 +112,9 @@ class TwoStep:
         counts = Counter(res.statuses.ravel().tolist()) if res.statuses is not None \
             else Counter({res.status.value: K * J * N})
         counts = {str(getattr(k, "value", k)): int(v) for k, v in counts.items()}
+        if non_finite:
+            counts["non_finite_solution"] = non_finite
         return Refinement(traj, chosen, E, totals, counts,
-                          batch.fallbacks, {"prepare": t1 - t0, "smooth": t2 - t1,
+                          batch.fallbacks + non_finite, {"prepare": t1 - t0, "smooth": t2 - t1,
                                             "score": t3 - t2, "select": t4 - t3},
                           res.iterations)

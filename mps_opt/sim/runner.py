@@ -322,6 +322,18 @@ def _collect(records: list[dict], out: Path, num_groups: int, fingerprint: str) 
     return merged
 
 
+def policies(config: RunConfig) -> dict[str, object]:
+    """What the formulation and solver do with unfinished solves (their
+    ``on_max_iterations`` and ``retry_failed`` settings, where they have them)."""
+    out: dict[str, object] = {}
+    for section in ("formulation", "solver"):
+        data = getattr(config, section)
+        for key in ("on_max_iterations", "retry_failed", "fallback"):
+            if key in data:
+                out[f"{section}.{key}"] = data[key]
+    return out
+
+
 def _summarize(config: RunConfig, records: list[dict], seconds: float, executor: str) -> dict:
     totals: Counter = Counter()
     statuses: Counter = Counter()
@@ -346,6 +358,7 @@ def _summarize(config: RunConfig, records: list[dict], seconds: float, executor:
         "seconds": {k: round(v, 4) for k, v in sorted(totals.items())},
         "status_counts": dict(sorted(statuses.items())),
         "fallbacks": fallbacks,
+        "policies": policies(config),
         "scenarios": {r.get("scenario_id") or f"{r['path']}#{r['index']}": r.get("stats")
                       for r in records},
     }

@@ -26,7 +26,12 @@ the distance to the boundary), centering ``sigma = (mu_aff / mu)^3``. An item st
 infeasibility certificate: with ``retry_failed`` every item that did not end OPTIMAL
 (and, after ``tail_after`` iterations, a chunk's last ``tail_items`` running items,
 which would each cost a full numpy pass per iteration) is re-solved by the ``fallback``
-backend (clarabel), whose status it then gets.
+backend (clarabel), whose status it then gets. Items that reached ``max_iter`` follow
+``on_max_iterations``: ``fallback`` (re-solved like the others) or ``use`` (the last
+iterate is returned with status MAX_ITERATIONS; the caller's policy applies). Every
+re-solve is counted in the result's ``extras["resolved"]`` as ``"<status>-><fallback>"``
+(e.g. ``"max_iterations->clarabel"``), so a run reports the interior point's unfinished
+solves even when the fallback then solved them.
 
 Patterns with a band wider than ``max_bandwidth`` (in the given variable order) are
 handed to the ``fallback`` backend whole.
@@ -40,7 +45,9 @@ from __future__ import annotations
 
 import functools
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
+from typing import Literal
 
 import numpy as np
 import scipy.sparse as sp
@@ -61,6 +68,8 @@ class BatchedIpmConfig(SolverConfig):
     max_bandwidth: int = 48
     fallback: str = "clarabel"  # backend for patterns with a wider band
     retry_failed: bool = True  # items that end without OPTIMAL are re-solved by fallback
+    # items at max_iter: re-solved by the fallback, or their last iterate returned as is
+    on_max_iterations: Literal["fallback", "use"] = "fallback"
     min_batch: int = 0  # smaller batches go to the fallback whole (per-pass overhead)
     tail_items: int = 8  # a chunk's last <= tail_items running items go to the fallback
     tail_after: int = 20  # ... once this many iterations are done
@@ -472,7 +481,8 @@ class BatchedIpmBackend(QPBackendBase):
         todo = np.flatnonzero(valid & finite)
         chunks = [todo[i:i + cfg.chunk] for i in range(0, len(todo), max(1, cfg.chunk))]
 
-        tail_ok = bool(cfg.retry_failed and self._fallback_backend() is not None)
+        resolve_max = cfg.on_max_iterations == "fallback"
+        tail_ok = bool(cfg.retry_failed and resolve_max and self._fallback_backend() is not None)
 
         def run(ids):
             T = lambda a: None if a is None else np.ascontiguousarray(a[ids].T)  # noqa: E731
@@ -493,10 +503,13 @@ class BatchedIpmBackend(QPBackendBase):
                 statuses[b] = _STATUS[s]
         bad = ~np.isfinite(x).all(1)
         x[bad] = 0.0 if qp.initial is None else item(qp.initial, n)[bad]
-        retry = [b for b in todo if statuses[b] != SolveStatus.OPTIMAL]
+        retry = [b for b in todo if statuses[b] != SolveStatus.OPTIMAL and
+                 (resolve_max or statuses[b] != SolveStatus.MAX_ITERATIONS)]
+        resolved: Counter = Counter()
         if retry and cfg.retry_failed and self._fallback_backend() is not None:
             # the few items the interior point did not finish go to the fallback backend
             retry = np.array(retry)
+            resolved.update(f"{SolveStatus(statuses[b]).value}->{cfg.fallback}" for b in retry)
             sub = _items(orig, retry, batch)
             res = self._fallback_backend().solve_qp(sub)
             x[retry] = np.asarray(res.solution).reshape(len(retry), n)
@@ -504,7 +517,7 @@ class BatchedIpmBackend(QPBackendBase):
                 statuses[b] = SolveStatus(st)
             iters[retry] = np.maximum(iters[retry], res.iterations)
         return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
-                         bandwidth=pat.bandwidth)
+                         bandwidth=pat.bandwidth, resolved=dict(resolved))
 
 
 def _with(qp: QuadraticProgram, **changes) -> QuadraticProgram:
