@@ -219,14 +219,21 @@ class RoadMap:
     driveways: tuple[Polyline, ...] = ()
 
     def __post_init__(self):
-        for group in dataclasses.fields(self):
-            kind = group.name[:-1]  # "road_edges" -> "road_edge"
-            for feature in getattr(self, group.name):
-                if isinstance(feature, StopSign):
-                    check_points(feature.position.reshape(1, -1),
-                                 f"{kind} feature {feature.id}", "position")
-                else:
-                    check_points(feature.points, f"{kind} feature {feature.id}")
+        checks = [(f"{group.name[:-1]} feature {feature.id}",  # road_edges -> road_edge
+                   "position" if isinstance(feature, StopSign) else "points",
+                   feature.position.reshape(1, -1) if isinstance(feature, StopSign)
+                   else feature.points)
+                  for group in dataclasses.fields(self) for feature in getattr(self, group.name)]
+        pts = [p.reshape(len(p), -1) for _, _, p in checks if p.size]
+        if not pts:
+            return
+        # one pass over every point (NaN fails the <=); the per-feature search only when
+        # something is wrong
+        xy = np.concatenate([p[:, :2] for p in pts])
+        rest = np.concatenate([p[:, 2:].ravel() for p in pts])
+        if not ((np.abs(xy) <= MAX_COORDINATE).all() and np.isfinite(rest).all()):
+            for what, field_name, points in checks:
+                check_points(points, what, field_name)
 
     def counts(self) -> dict[str, int]:
         return {
