@@ -340,6 +340,13 @@ def _scenario(path: Path, data: dict) -> Scenario:
     )
 
 
+def json_scenario_id(path: str | os.PathLike) -> str:
+    """The scenario id :func:`load_json_scenario` gives a file, from the parsed JSON alone
+    (no tracks or map built)."""
+    path = Path(path)
+    return str(_load(path).get("scenario_id") or path.stem)
+
+
 def heading_unit(path: str | os.PathLike) -> str:
     """'deg' or 'rad': the heading unit :func:`load_json_scenario` detects for a file."""
     path = Path(path)

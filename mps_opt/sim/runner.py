@@ -183,9 +183,13 @@ def check_config(config: RunConfig) -> None:
 
 def job_scenario_id(job: Job) -> str:
     """The scenario id of a job's record, read without building the scenario where the
-    format allows it (a TFRecord's proto)."""
-    from mps_opt.data.loading import _is_tfrecord, load_scenario
+    format allows it (a TFRecord's proto, a JSON's parsed text)."""
+    from mps_opt.data.loading import _is_json, _is_tfrecord, load_scenario
 
+    if _is_json(Path(job.path)):
+        from mps_opt.data.gpudrive_json import json_scenario_id
+
+        return json_scenario_id(job.path)
     if _is_tfrecord(Path(job.path)):
         from mps_opt.data.womd import record_scenario_id
 

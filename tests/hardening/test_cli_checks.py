@@ -241,3 +241,13 @@ def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_p
 
     for p in done:
         assert read_rollouts(p).x.shape[0] == 1
+
+
+def test_a_json_and_a_tfrecord_with_one_scenario_id_are_refused(capsys, tmp_path):
+    data = json.loads(JSON.read_text())
+    data["scenario_id"] = "637f20cafde22ff8"  # the bundled TFRecord's id
+    twin = tmp_path / "twin.json"
+    twin.write_text(json.dumps(data))
+    code, _, err = run(capsys, "simulate", REAL, twin, *SMALL, "--out", tmp_path / "run")
+    one_line(code, err, str(twin), str(REAL), "637f20cafde22ff8")
+    assert not (tmp_path / "run").exists()
