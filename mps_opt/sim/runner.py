@@ -139,7 +139,9 @@ def check_resumable(out_dir: str | os.PathLike, config: RunConfig) -> None:
             continue  # unreadable: that scenario is recomputed
         if stats.get(FINGERPRINT_KEY) != want:
             changed = [k for k in config_changes(out, config) if not k.startswith("submission.")]
-            why = f"differs at {', '.join(changed[:4])}" if changed else "another config"
+            why = f"differs at {', '.join(changed[:4])}" if changed else \
+                "no config fingerprint recorded" if FINGERPRINT_KEY not in stats else \
+                "another config or package version"
             raise ConfigError(f"{out}: holds outputs of another config ({path.name}: {why}); "
                               f"use --no-resume to recompute them, or another --out")
 
