@@ -2,9 +2,9 @@
 
 A spatial index that tabulates "the nearby map points of each grid cell" only needs the
 cells within a search radius of some point. A dense table over the bounding box of all
-points grows with the map's *area*: one stray point 4000 km away makes it terabytes. Here
-only the cells near a point are kept, as sorted integer keys; a lookup is a binary search
-(``searchsorted``). Where the bounding box has few cells compared to the occupied ones
+points grows with the map's *area*: one stray point 4000 km away asks for tens of
+gigabytes or more. Here only the cells near a point are kept, as sorted integer keys; a
+lookup is a binary search (``searchsorted``). Where the bounding box has few cells compared to the occupied ones
 (every real map), a dense row map over the box replaces the search (same result, one
 gather), its size still bounded by a multiple of the number of occupied cells.
 
@@ -82,6 +82,9 @@ class OccupiedCells:
         if Gx * Gy <= max(DENSE_FACTOR * len(keys), _DENSE_MIN):
             dense = np.full(Gx * Gy + 1, -1, np.int32)
             dense[(keys // STRIDE) * Gy + keys % STRIDE] = np.arange(len(keys), dtype=np.int32)
+            dense.setflags(write=False)
+        keys = keys.copy()
+        keys.setflags(write=False)
         return cls(np.asarray(origin, dtype=np.float64), float(cell), (Gx, Gy), keys, dense)
 
     def subset(self, keep: np.ndarray) -> "OccupiedCells":
