@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     except MpsOptError as e:
         print(f"mps-opt {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
+    except (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+            PermissionError) as e:
         print(f"mps-opt {args.command}: error: {e.filename}: {e.strerror}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into e.g. `head`: not an error of ours

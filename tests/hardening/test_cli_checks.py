@@ -135,6 +135,8 @@ def test_out_naming_a_file_and_binary_config_files_are_one_line(capsys, tmp_path
     f.write_text("x")
     code, _, err = run(capsys, "simulate", REAL, *SMALL, "--out", f)
     one_line(code, err, str(f), "not a directory")
+    code, _, err = run(capsys, "sweep", REPO / "experiments" / "smoke.yaml", "--out", f)
+    one_line(code, err, str(f), "File exists")
     binary = tmp_path / "binary.yaml"
     binary.write_bytes(bytes(range(256)) * 8)
     for argv in (["simulate", REAL, "--config", binary, "--out", tmp_path / "r"],
