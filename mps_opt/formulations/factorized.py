@@ -34,7 +34,6 @@ The energies per stage and the BP convergence of every call are returned in
 from __future__ import annotations
 
 import time
-from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -48,7 +47,8 @@ from mps_opt.factors.smooth import smoothing_energies
 from mps_opt.formulations.base import FormulationConfig, Refinement
 from mps_opt.formulations.discrete_mrf import (BIG, PairwiseMRF, colouring, gibbs, icm,
                                                min_sum_bp)
-from mps_opt.formulations.two_step import TwoStep, empty_refinement, frame_to_world
+from mps_opt.formulations.two_step import (TwoStep, empty_refinement, frame_to_world,
+                                           status_counts)
 from mps_opt.problems import ProblemClass, SolveStatus
 from mps_opt.proposals.base import ProposalSet
 from mps_opt.scene import SceneHistory
@@ -147,10 +147,7 @@ class Factorized(TwoStep):
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
         batch = prepare(history, proposals, cfg.dt)
         t1 = time.perf_counter()
-        res = self.smooth(batch)
-        states = np.asarray(res.solution)
-        if not np.isfinite(states).all():  # a failed backend: fall back to the anchors
-            states = np.where(np.isfinite(states), states, batch.finite_difference_states())
+        res, states, non_finite = self.smooth_with_fallback(batch)
         t2 = time.perf_counter()
         rep, count, slot = unique_candidates(batch, cfg.max_candidates)
         M = rep.shape[1]
@@ -173,13 +170,11 @@ class Factorized(TwoStep):
         traj_frame = su[np.arange(K)[:, None], x, np.arange(N)[None, :]]  # [K, N, F, 4]
         traj = frame_to_world(traj_frame, batch)
         factor_E = self._joint_factor_energies(unary_parts, mrf, slot)
-        counts = Counter(res.statuses.ravel().tolist()) if res.statuses is not None \
-            else Counter({res.status.value: K * J * N})
-        counts = {str(getattr(k, "value", k)): int(v) for k, v in counts.items()}
+        counts = status_counts(res, K * J * N, non_finite)
         info.update(edges=int(pairs.num_edges), labels=int(M),
                     distinct_per_agent=round(float(valid.sum(1).mean()), 2))
         t5 = time.perf_counter()
-        return Refinement(traj, best_j, joint_E, factor_E, counts, batch.fallbacks,
+        return Refinement(traj, best_j, joint_E, factor_E, counts, batch.fallbacks + non_finite,
                           {"prepare": t1 - t0, "smooth": t2 - t1, "score": t3 - t2,
                            **{f"score.{k}": v for k, v in secs.items()},
                            "select": t4 - t3, "assemble": t5 - t4},

@@ -64,6 +64,17 @@ def unusable_candidates(batch: CandidateBatch) -> np.ndarray:
     return ~batch.usable.any(-1) & batch.present.any(-1)[:, None]
 
 
+def status_counts(res, total: int, non_finite: int = 0) -> dict[str, int]:
+    """SolveStatus value -> count of a SolveResult's items (``total`` if it has one status),
+    plus ``non_finite_solution`` for the trajectories replaced after the solve."""
+    counts = Counter(res.statuses.ravel().tolist()) if res.statuses is not None \
+        else Counter({res.status.value: total})
+    counts = {str(getattr(k, "value", k)): int(v) for k, v in counts.items()}
+    if non_finite:
+        counts["non_finite_solution"] = non_finite
+    return counts
+
+
 class TwoStep:
     """Smooth (closed_form, gauss_newton, ...) -> score -> softmin."""
 
@@ -89,6 +100,19 @@ class TwoStep:
             weights=self.scorer.weights.smoothing)
         return self.backend.solve(problem)
 
+    def smooth_with_fallback(self, batch: CandidateBatch):
+        """(SolveResult, states [K, J, N, F, 4], non-finite count): the smoothed states,
+        with trajectories a failed backend left non-finite replaced by the anchors (and
+        counted, whatever status the backend gave them)."""
+        res = self.smooth(batch)
+        states = np.asarray(res.solution)
+        non_finite = 0
+        if not np.isfinite(states).all():
+            fd = batch.finite_difference_states()
+            non_finite = int((~np.isfinite(states).all((-1, -2)) & batch.present[:, None]).sum())
+            states = np.where(np.isfinite(states), states, fd)
+        return res, states, non_finite
+
     def refine(self, history: SceneHistory, proposals: ProposalSet,
                rng: np.random.Generator) -> Refinement:
         t0 = time.perf_counter()
@@ -98,14 +122,7 @@ class TwoStep:
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
         batch = prepare(history, proposals, self.config.dt)
         t1 = time.perf_counter()
-        res = self.smooth(batch)
-        states = np.asarray(res.solution)
-        non_finite = 0
-        if not np.isfinite(states).all():  # a failed backend: fall back to the anchors
-            fd = batch.finite_difference_states()
-            # counted, whatever status the backend gave them
-            non_finite = int((~np.isfinite(states).all((-1, -2)) & batch.present[:, None]).sum())
-            states = np.where(np.isfinite(states), states, fd)
+        res, states, non_finite = self.smooth_with_fallback(batch)
         t2 = time.perf_counter()
         totals, _ = self.scorer.energies(states, batch, history.scenario)
         E = sum(totals.values())
@@ -114,11 +131,7 @@ class TwoStep:
         chosen, _ = softmin_draw(E, self.config.temperature, rng)
         traj = selected_world(states, chosen, batch)
         t4 = time.perf_counter()
-        counts = Counter(res.statuses.ravel().tolist()) if res.statuses is not None \
-            else Counter({res.status.value: K * J * N})
-        counts = {str(getattr(k, "value", k)): int(v) for k, v in counts.items()}
-        if non_finite:
-            counts["non_finite_solution"] = non_finite
+        counts = status_counts(res, K * J * N, non_finite)
         return Refinement(traj, chosen, E, totals, counts,
                           batch.fallbacks + non_finite, {"prepare": t1 - t0, "smooth": t2 - t1,
                                             "score": t3 - t2, "select": t4 - t3},

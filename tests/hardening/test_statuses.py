@@ -84,3 +84,10 @@ def test_nlp_max_iterations_policy_is_explicit_and_reported(tmp_path):
     n = fb["status_counts"]["max_iterations"]
     assert n > 0 and fb["fallbacks"] >= n
     assert fb["policies"]["formulation.on_max_iterations"] == "fallback"
+
+
+def test_factorized_counts_injected_faults_and_completes(tmp_path):
+    run, _ = _run(tmp_path, "factorized-nan", formulation="factorized", solver="faulty",
+                  overrides={"solver.mode": "nan", "solver.fraction": 0.3})
+    counts = run["status_counts"]
+    assert counts["non_finite_solution"] > 0 and run["fallbacks"] >= counts["non_finite_solution"]
