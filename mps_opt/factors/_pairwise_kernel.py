@@ -100,3 +100,48 @@ def fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, 
                     if m2 < c2:
                         w += np.exp(-m2)
                 acc[a, b] += np.float32(w)
+
+
+@numba.njit(cache=True, parallel=True)
+def joint_collision(px, py, cs, sn, agent, kk, ii, mm, tt, starts, thr2, c2, out):
+    """out[k, j, i] += v_im^2 and out[k, j, m] += v_mi^2 for every near (k, pair, t) row
+    and every joint sample j (both agents take sample j): the joint scorer's f_C.
+
+    px, py, cs, sn: [K, N, F, J]; agent [N, 4] as :func:`fill_tables`; kk, ii, mm, tt [R]:
+    the near rows sorted by rollout, ``starts`` [K + 1] each rollout's first row; thr2 [R];
+    out [K, J, N] float64. Parallel over rollouts (a thread owns out[k]); rows in order.
+    """
+    K = out.shape[0]
+    J = out.shape[1]
+    cut = np.sqrt(c2)
+    for k in numba.prange(K):
+        for r in range(starts[k], starts[k + 1]):
+            i, m, t = ii[r], mm[r], tt[r]
+            isl_i, isw_i, hl_i, hw_i = agent[i, 0], agent[i, 1], agent[i, 2], agent[i, 3]
+            isl_m, isw_m, hl_m, hw_m = agent[m, 0], agent[m, 1], agent[m, 2], agent[m, 3]
+            r_m = np.sqrt(hl_m * hl_m + hw_m * hw_m) * max(isl_i, isw_i)
+            r_i = np.sqrt(hl_i * hl_i + hw_i * hw_i) * max(isl_m, isw_m)
+            cut_im = (cut + r_m) * (cut + r_m)
+            cut_mi = (cut + r_i) * (cut + r_i)
+            lim = thr2[r]
+            xi, yi, ci, si = px[k, i, t], py[k, i, t], cs[k, i, t], sn[k, i, t]
+            xm, ym, cm, sm = px[k, m, t], py[k, m, t], cs[k, m, t], sn[k, m, t]
+            for j in range(J):
+                dx = xm[j] - xi[j]
+                dy = ym[j] - yi[j]
+                if not (dx * dx + dy * dy < lim):
+                    continue
+                ux = (dx * ci[j] + dy * si[j]) * isl_i
+                uy = (dy * ci[j] - dx * si[j]) * isw_i
+                if ux * ux + uy * uy < cut_im:
+                    m2 = _box_min_m2(dx, dy, ci[j], si[j], cm[j], sm[j], isl_i, isw_i,
+                                     hl_m, hw_m)
+                    if m2 < c2:
+                        out[k, j, i] += np.exp(-m2)
+                ux = (dx * cm[j] + dy * sm[j]) * isl_m
+                uy = (dy * cm[j] - dx * sm[j]) * isw_m
+                if ux * ux + uy * uy < cut_mi:
+                    m2 = _box_min_m2(-dx, -dy, cm[j], sm[j], ci[j], si[j], isl_m, isw_m,
+                                     hl_i, hw_i)
+                    if m2 < c2:
+                        out[k, j, m] += np.exp(-m2)

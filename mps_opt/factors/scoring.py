@@ -14,6 +14,9 @@ the smallest Mahalanobis radius is needed. For the 9 box points ``c + a e1 + b e
 in i's frame) the minimum over a has the closed form ``min(0, |e1|^2 - 2 |c.e1 + b e1.e2|)``
 added to ``|c|^2 + b^2 |e2|^2 + 2 b c.e2``, so three candidates in b remain.
 
+The scorer's f_C runs in a compiled kernel (numba, parallel over rollouts); the plain
+numpy form of the same computation is kept as ``collision_energy_reference``.
+
 Pruning is exact: a pair whose centers are farther apart than ``reach_i + half-diagonal_m``
 has every box point of m beyond agent i's cutoff, so it is skipped before any field is
 evaluated; first per (rollout, agent, step) with the bounding box of the J candidates,
@@ -115,11 +118,72 @@ def box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
     return best
 
 
+def _near_rows(xy, length, width, params: FieldParams, present):
+    """Stage 1 of f_C: the (k, pair, t) rows where the bounding boxes of the J candidates
+    of the pair's agents come within reach. (kk, ii, mm, tt, thr [N, N]) or None."""
+    K, J, N, F, _ = xy.shape
+    length = np.asarray(length, dtype=np.float64)
+    width = np.asarray(width, dtype=np.float64)
+    reach = params.reach(length, width)
+    half_diag = 0.5 * np.hypot(length, width)
+    # an unordered pair matters if either direction can reach the other's box
+    thr = np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
+    lo = xy.min(1)  # [K, N, F, 2]
+    hi = xy.max(1)
+    iu, ju = np.triu_indices(N, 1)
+    pres = np.ones((K, N), bool) if present is None else np.asarray(present, bool)
+    pair_ok = pres[:, iu] & pres[:, ju]  # [K, P]
+    thr_p = (thr[iu, ju] ** 2).astype(lo.dtype)[None, :, None]
+    near = np.zeros((K, len(iu), F), bool)
+    for k in range(K):  # per rollout: temporaries stay small
+        gap = np.maximum(lo[k, ju] - hi[k, iu], lo[k, iu] - hi[k, ju])
+        np.maximum(gap, 0, out=gap)
+        near[k] = np.einsum("ptc,ptc->pt", gap, gap) < thr_p[0]
+    near &= pair_ok[:, :, None]
+    kk, pp, tt = np.nonzero(near)  # sorted by rollout
+    if len(kk) == 0:
+        return None
+    return kk, iu[pp], ju[pp], tt, thr
+
+
 def collision_energy(xy: np.ndarray, heading: np.ndarray, length, width,
                      params: FieldParams, present: np.ndarray | None = None,
                      cos_sin=None) -> np.ndarray:
     """[K, J, N] per agent i: sum over steps and other agents m of max-field^2 of m's
-    box points in i's field (unweighted). Shapes as :func:`obstacle_energy`."""
+    box points in i's field (unweighted). Shapes as :func:`obstacle_energy`.
+
+    The pruning of :func:`collision_energy_reference`, then a compiled kernel (numba)
+    parallel over rollouts; equal to the reference to float32 rounding."""
+    K, J, N, F = heading.shape
+    out = np.zeros((K, J, N), np.float64)
+    if N < 2 or K * J * F == 0:
+        return out
+    xy = np.asarray(xy)
+    rows = _near_rows(xy, length, width, params, present)
+    if rows is None:
+        return out
+    kk, ii, mm, tt, thr = rows
+    from mps_opt.factors._pairwise_kernel import joint_collision
+
+    C, S = cos_sin if cos_sin is not None else (np.cos(heading), np.sin(heading))
+    lay = lambda a: np.ascontiguousarray(np.moveaxis(a, 1, -1), dtype=np.float32)  # noqa: E731
+    length = np.asarray(length, dtype=np.float64)
+    width = np.asarray(width, dtype=np.float64)
+    sl, sw = params.sigmas(length, width)
+    agent = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1).astype(np.float32)
+    starts = np.searchsorted(kk, np.arange(K + 1)).astype(np.int64)
+    joint_collision(lay(xy[..., 0]), lay(xy[..., 1]), lay(C), lay(S), agent,
+                    kk.astype(np.int64), ii.astype(np.int64), mm.astype(np.int64),
+                    tt.astype(np.int64), starts, (thr[ii, mm] ** 2).astype(np.float32),
+                    np.float32(params.cutoff ** 2), out)
+    return out
+
+
+def collision_energy_reference(xy: np.ndarray, heading: np.ndarray, length, width,
+                               params: FieldParams, present: np.ndarray | None = None,
+                               cos_sin=None) -> np.ndarray:
+    """The definition of :func:`collision_energy` in plain numpy (chunked arrays; the
+    scorer's implementation before the compiled kernel, kept as the tests' reference)."""
     K, J, N, F = heading.shape
     out = np.zeros(K * J * N, np.float64)
     if N < 2 or K * J * F == 0:

@@ -1,0 +1,30 @@
+"""The compiled joint f_C equals its numpy reference on real candidates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.factors.graph import prepare
+from mps_opt.factors.scoring import collision_energy, collision_energy_reference
+from mps_opt.formulations.registry import load_formulation
+
+
+def test_compiled_collision_energy_equals_reference(real_history):
+    from mps_opt.proposals.registry import build_proposal
+
+    proposals = build_proposal("lane_graph").propose(real_history, 80, 20, np.random.default_rng(0))
+    f = load_formulation("two_step")
+    batch = prepare(real_history, proposals, 0.1)
+    states = np.asarray(f.smooth(batch).solution)
+    K, J, N, F = batch.shape
+    h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
+                               0.5).astype(np.float32)
+    present = batch.present.copy()
+    present[0, 3] = False  # an absent agent takes no part
+    args = (states[..., :2], h, batch.length, batch.width, f.scorer.fields, present)
+    ref = collision_energy_reference(*args)
+    got = collision_energy(*args)
+    assert ref.max() > 1.0 and (ref > 0).sum() > 100  # the scene has close pairs
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)
+    assert got[0, :, 3].max() == 0.0
