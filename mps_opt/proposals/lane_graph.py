@@ -107,23 +107,15 @@ class LaneGraphProposal:
         uniform = rng.random((K, N, J))
         noise = rng.standard_normal((2, K, J, N))
 
-        speed, direction = current_direction(history)           # [K, N], [K, N, 2]
         xy = history.xy[:, :, -1]
         heading = history.heading[:, :, -1]
         types = np.asarray(history.agent_type)
         laneish = np.isin(types, (int(ObjectType.VEHICLE), int(ObjectType.CYCLIST)))
 
-        # Every (k, n, j) picks one row of a table of trajectories (lane modes, then
-        # perturbed constant velocity rows); one np.take writes the [K, N, J, F, 2]
-        # output, returned as a transposed view [K, J, N, F, 2].
-        per_agent = np.zeros((K, N, J))
-        use_lane = np.zeros((K, N), dtype=bool)
-        pick_all = np.zeros((K, N, J), dtype=np.int64)
-        tables = []
-
         # --- lane modes for vehicles / cyclists, once per distinct agent state
         idx = map_index(history.scenario)
         kk, nn = np.nonzero(np.broadcast_to(laneish, (K, N)))
+        owned = None
         if len(kk) and idx.lane_tree is not None:
             state = np.stack([nn.astype(np.float64), xy[kk, nn, 0], xy[kk, nn, 1],
                               history.velocity[kk, nn, -1, 0], history.velocity[kk, nn, -1, 1],
@@ -134,26 +126,54 @@ class LaneGraphProposal:
             modes = self._lane_modes(idx, history, uniq[:, 1:3], uniq[:, 3:5], uniq[:, 5],
                                      types[un], history.length[un], F, dt)
             if modes is not None:
-                m_agent, m_logp, m_anchor = modes
-                has = np.zeros(len(uniq), dtype=bool)
-                has[m_agent] = True
-                sel = has[inverse]                                   # rows of (kk, nn)
-                kk, nn, inv = kk[sel], nn[sel], inverse[sel]
-                # Inverse-CDF draw per (k, n, j) among that agent's modes (offset trick:
-                # the CDF of agent u lives in (u, u + 1]).
-                p = np.exp(m_logp)
-                start = np.searchsorted(m_agent, np.arange(len(uniq)))
-                cum = np.cumsum(p)
-                base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
-                cdf = cum - base[m_agent] + m_agent
-                q = inv[:, None] + uniform[kk, nn] * (1 - 1e-9)      # [R, J]
-                pick = np.searchsorted(cdf, q, side="left")
-                count = np.bincount(m_agent, minlength=len(uniq))
-                pick = np.clip(pick, start[inv][:, None], (start + count - 1)[inv][:, None])
-                pick_all[kk, nn] = pick
-                tables.append(m_anchor)
-                per_agent[kk, nn] = m_logp[pick]
-                use_lane[kk, nn] = True
+                owned = (kk, nn, inverse, len(uniq), modes)
+        return self._assemble(history, F, J, uniform, noise, owned)
+
+    def _assemble(self, history: SceneHistory, F: int, J: int, uniform: np.ndarray,
+                  noise: np.ndarray, owned) -> ProposalSet:
+        """The ProposalSet from a mode table and the draws.
+
+        uniform: [K, N, J] in [0, 1), noise: [2, K, J, N] standard normal (drawn first, so
+        the result depends on the seed only). owned: None, or (kk, nn [R] the (rollout,
+        agent) pairs that may own modes, inverse [R] their owner ids in [0, U), U, (agent
+        [M] owner ids sorted, log prob [M] normalized per owner, anchors [M, F, 2])).
+        Each (k, n, j) of an owner with modes draws one of them by inverse CDF; every other
+        (k, n) walks / drives with perturbed constant velocity.
+        """
+        K, N = history.num_rollouts, history.num_agents
+        dt = history.dt
+        speed, direction = current_direction(history)           # [K, N], [K, N, 2]
+        xy = history.xy[:, :, -1]
+        types = np.asarray(history.agent_type)
+
+        # Every (k, n, j) picks one row of a table of trajectories (lane modes, then
+        # perturbed constant velocity rows); one np.take writes the [K, N, J, F, 2]
+        # output, returned as a transposed view [K, J, N, F, 2].
+        per_agent = np.zeros((K, N, J))
+        use_lane = np.zeros((K, N), dtype=bool)
+        pick_all = np.zeros((K, N, J), dtype=np.int64)
+        tables = []
+        if owned is not None:
+            kk, nn, inverse, num_owners, (m_agent, m_logp, m_anchor) = owned
+            has = np.zeros(num_owners, dtype=bool)
+            has[m_agent] = True
+            sel = has[inverse]                                   # rows of (kk, nn)
+            kk, nn, inv = kk[sel], nn[sel], inverse[sel]
+            # Inverse-CDF draw per (k, n, j) among that owner's modes (offset trick:
+            # the CDF of owner u lives in (u, u + 1]).
+            p = np.exp(m_logp)
+            start = np.searchsorted(m_agent, np.arange(num_owners))
+            cum = np.cumsum(p)
+            base = np.where(start > 0, cum[np.maximum(start - 1, 0)], 0.0)
+            cdf = cum - base[m_agent] + m_agent
+            q = inv[:, None] + uniform[kk, nn] * (1 - 1e-9)      # [R, J]
+            pick = np.searchsorted(cdf, q, side="left")
+            count = np.bincount(m_agent, minlength=num_owners)
+            pick = np.clip(pick, start[inv][:, None], (start + count - 1)[inv][:, None])
+            pick_all[kk, nn] = pick
+            tables.append(m_anchor)
+            per_agent[kk, nn] = m_logp[pick]
+            use_lane[kk, nn] = True
 
         # --- perturbed constant velocity where no lane mode applies
         ck, cn = np.nonzero(~use_lane)
@@ -190,84 +210,14 @@ class LaneGraphProposal:
         when no agent matches a lane."""
         U = len(pos)
         speed = np.linalg.norm(vel, axis=1)
-        # Query the current position and a look-ahead point (position + velocity x
-        # lookahead_seconds): the second finds the lane an agent is changing or turning
-        # into. Look-ahead matches pay ``lookahead_penalty`` in cost.
-        look = pos + vel * self.lookahead_seconds
-        qxy = np.concatenate([pos, look])
-        qagent = np.concatenate([np.arange(U), np.arange(U)])
-        qlook = np.repeat([False, True], U)
-        kq = min(48, len(idx.pt_xy))
-        dist, pt = idx.lane_tree.query(qxy, k=kq, distance_upper_bound=self.match_radius)
-        dist, pt = dist.reshape(2 * U, kq), pt.reshape(2 * U, kq)
-        ok = pt < len(idx.pt_xy)
-        query = np.broadcast_to(np.arange(2 * U)[:, None], (2 * U, kq))[ok]
-        pt, dist = pt[ok], dist[ok]
-        agent = qagent[query]
-        lane = idx.pt_lane[pt]
-        tan = idx.pt_tangent[pt]
-        dh = np.abs(np.angle(np.exp(1j * (np.arctan2(tan[:, 1], tan[:, 0]) - heading[agent]))))
-        ok = dh <= self.heading_tolerance
-        ok &= ~((idx.lane_type[lane] == _BIKE_LANE) & (types[agent] == int(ObjectType.VEHICLE)))
-        query, agent, pt, dist, lane, tan, dh = (a[ok] for a in (query, agent, pt, dist, lane, tan, dh))
-        if not len(agent):
+        matched = self._match_lanes(idx, pos, vel, heading, types)
+        if matched is None:
             return None
-        # Nearest point per (query, lane).
-        order = np.lexsort((dist, lane, query))
-        query, agent, pt, lane, tan, dh = (a[order] for a in (query, agent, pt, lane, tan, dh))
-        first = np.concatenate([[True], (np.diff(query) != 0) | (np.diff(lane) != 0)])
-        query, agent, pt, lane, tan, dh = (a[first] for a in (query, agent, pt, lane, tan, dh))
-        rel = qxy[query] - idx.pt_xy[pt]
-        lat = tan[:, 0] * rel[:, 1] - tan[:, 1] * rel[:, 0]
-        s_q = idx.pt_s[pt] + (rel * tan).sum(1)
-        # The agent's own arc length: look-ahead matches step back by the look-ahead travel.
-        back = np.where(qlook[query], (vel[agent] * tan).sum(1) * self.lookahead_seconds, 0.0)
-        s0 = np.clip(s_q - back, 0.0, idx.lane_length[lane])
-        cost = (lat / self.lateral_scale) ** 2 + (dh / self.heading_scale) ** 2
-        cost = cost + np.where(qlook[query], self.lookahead_penalty, 0.0)
-        # Best match per (agent, lane), then the max_lanes best lanes per agent.
-        order = np.lexsort((cost, lane, agent))
-        agent, lane, s0, cost = agent[order], lane[order], s0[order], cost[order]
-        first = np.concatenate([[True], (np.diff(agent) != 0) | (np.diff(lane) != 0)])
-        agent, lane, s0, cost = agent[first], lane[first], s0[first], cost[first]
-        order = np.lexsort((cost, agent))
-        agent, lane, s0, cost = agent[order], lane[order], s0[order], cost[order]
-        rank = np.arange(len(agent)) - np.searchsorted(agent, agent)
-        keep = rank < self.max_lanes
-        agent, lane, s0, cost = agent[keep], lane[keep], s0[keep], cost[keep]
-        lw = -0.5 * cost
-        lw = lw - _group_logsumexp(lw, agent, U)[agent]
-
-        # Routes per (agent, lane): Python loop over matches only (routes are cached).
+        agent, lane, s0, lw, _ = matched
         t = dt * np.arange(1, F + 1)
-        vlim = idx.lane_speed_limit[lane]
         v0 = speed[agent]
-        v_up = np.where(vlim > 0, np.maximum(vlim, v0 + 2.0), v0 + 3.0)
-        reach = s0 + _ramp(v0, np.full_like(v0, 1.5), v_up, t[-1:])[:, 0] + 5.0
-        red, caution = self._signal_lanes(history)
-        r_match, r_route = [], []
-        for m in range(len(agent)):
-            routes = idx.routes_from(int(lane[m]), float(reach[m]), self.max_routes)
-            r_match.extend([m] * len(routes))
-            r_route.extend(routes)
-        r_match = np.asarray(r_match, dtype=np.int64)
-        r_route = np.asarray(r_route, dtype=np.int64)
-        # First stop ahead per row: the stops of each used route (arc length, kind), padded.
-        used, r_inv = np.unique(r_route, return_inverse=True)
-        stops = [self._route_stops(idx, int(r), red, caution) for r in used]
-        width = max(1, max(len(st[0]) for st in stops))
-        stop_s = np.full((len(used), width), np.inf)
-        stop_k = np.zeros((len(used), width), dtype=np.int64)
-        for i, (ss, kk_) in enumerate(stops):
-            stop_s[i, :len(ss)], stop_k[i, :len(ss)] = ss, kk_
-        margin = 0.5 * length[agent[r_match]] + 0.5
-        d_all = stop_s[r_inv.reshape(-1)] - (s0[r_match] + margin)[:, None]   # [R, width]
-        d_all = np.where(d_all > -1.0, d_all, np.inf)
-        first = np.argmin(d_all, axis=1)
-        rows = np.arange(len(r_match))
-        d_stop = d_all[rows, first]                          # distance center -> stop (m)
-        stop_kind = np.where(np.isfinite(d_stop), stop_k[r_inv.reshape(-1)][rows, first], 0)
-        # stop_kind: 0 none, 1 red light, 2 caution light, 3 stop sign
+        r_match, r_route, d_stop, stop_kind, v_up = self._route_rows(idx, history, lane, s0, v0,
+                                                                     length[agent], t)
         n_routes = np.bincount(r_match, minlength=len(agent))[r_match]
         ra = agent[r_match]
         rv0, rvup, rs0 = v0[r_match], v_up[r_match], s0[r_match]
@@ -337,6 +287,100 @@ class LaneGraphProposal:
         m_agent, m_logp, m_anchor = m_agent[order], m_logp[order], m_anchor[order]
         m_logp = m_logp - _group_logsumexp(m_logp, m_agent, U)[m_agent]
         return m_agent, m_logp, m_anchor
+
+    def _match_lanes(self, idx: MapIndex, pos: np.ndarray, vel: np.ndarray, heading: np.ndarray,
+                     types: np.ndarray):
+        """Lane matches of U agents (pos, vel [U, 2], heading, types [U]), step 1 of the
+        module docstring: (agent [M] sorted, lane [M], s0 [M] the agent's arc length on
+        the lane (m), lw [M] log lane weight normalized per agent, lat [M] signed lateral
+        offset (m) of the query point from the lane centre); None when no agent matches
+        a lane."""
+        U = len(pos)
+        # Query the current position and a look-ahead point (position + velocity x
+        # lookahead_seconds): the second finds the lane an agent is changing or turning
+        # into. Look-ahead matches pay ``lookahead_penalty`` in cost.
+        look = pos + vel * self.lookahead_seconds
+        qxy = np.concatenate([pos, look])
+        qagent = np.concatenate([np.arange(U), np.arange(U)])
+        qlook = np.repeat([False, True], U)
+        kq = min(48, len(idx.pt_xy))
+        dist, pt = idx.lane_tree.query(qxy, k=kq, distance_upper_bound=self.match_radius)
+        dist, pt = dist.reshape(2 * U, kq), pt.reshape(2 * U, kq)
+        ok = pt < len(idx.pt_xy)
+        query = np.broadcast_to(np.arange(2 * U)[:, None], (2 * U, kq))[ok]
+        pt, dist = pt[ok], dist[ok]
+        agent = qagent[query]
+        lane = idx.pt_lane[pt]
+        tan = idx.pt_tangent[pt]
+        dh = np.abs(np.angle(np.exp(1j * (np.arctan2(tan[:, 1], tan[:, 0]) - heading[agent]))))
+        ok = dh <= self.heading_tolerance
+        ok &= ~((idx.lane_type[lane] == _BIKE_LANE) & (types[agent] == int(ObjectType.VEHICLE)))
+        query, agent, pt, dist, lane, tan, dh = (a[ok] for a in (query, agent, pt, dist, lane, tan, dh))
+        if not len(agent):
+            return None
+        # Nearest point per (query, lane).
+        order = np.lexsort((dist, lane, query))
+        query, agent, pt, lane, tan, dh = (a[order] for a in (query, agent, pt, lane, tan, dh))
+        first = np.concatenate([[True], (np.diff(query) != 0) | (np.diff(lane) != 0)])
+        query, agent, pt, lane, tan, dh = (a[first] for a in (query, agent, pt, lane, tan, dh))
+        rel = qxy[query] - idx.pt_xy[pt]
+        lat = tan[:, 0] * rel[:, 1] - tan[:, 1] * rel[:, 0]
+        s_q = idx.pt_s[pt] + (rel * tan).sum(1)
+        # The agent's own arc length: look-ahead matches step back by the look-ahead travel.
+        back = np.where(qlook[query], (vel[agent] * tan).sum(1) * self.lookahead_seconds, 0.0)
+        s0 = np.clip(s_q - back, 0.0, idx.lane_length[lane])
+        cost = (lat / self.lateral_scale) ** 2 + (dh / self.heading_scale) ** 2
+        cost = cost + np.where(qlook[query], self.lookahead_penalty, 0.0)
+        # Best match per (agent, lane), then the max_lanes best lanes per agent.
+        order = np.lexsort((cost, lane, agent))
+        agent, lane, s0, cost, lat = agent[order], lane[order], s0[order], cost[order], lat[order]
+        first = np.concatenate([[True], (np.diff(agent) != 0) | (np.diff(lane) != 0)])
+        agent, lane, s0, cost, lat = agent[first], lane[first], s0[first], cost[first], lat[first]
+        order = np.lexsort((cost, agent))
+        agent, lane, s0, cost, lat = agent[order], lane[order], s0[order], cost[order], lat[order]
+        rank = np.arange(len(agent)) - np.searchsorted(agent, agent)
+        keep = rank < self.max_lanes
+        agent, lane, s0, cost, lat = agent[keep], lane[keep], s0[keep], cost[keep], lat[keep]
+        lw = -0.5 * cost
+        lw = lw - _group_logsumexp(lw, agent, U)[agent]
+        return agent, lane, s0, lw, lat
+
+    def _route_rows(self, idx: MapIndex, history: SceneHistory, lane: np.ndarray, s0: np.ndarray,
+                    v0: np.ndarray, length: np.ndarray, t: np.ndarray):
+        """Routes of M lane matches (lane, s0 (m), speed v0 (m/s), box length (m) [M];
+        t [F] (s)), step 2 of the module docstring: (match [R] sorted, route [R] indices
+        into ``idx.routes``, d_stop [R] distance (m) from the box center to the first
+        stop ahead (inf: none), stop_kind [R] 0 none, 1 red light, 2 caution light, 3
+        stop sign, v_up [M] the speed_up target (m/s))."""
+        # Routes per (agent, lane): Python loop over matches only (routes are cached).
+        vlim = idx.lane_speed_limit[lane]
+        v_up = np.where(vlim > 0, np.maximum(vlim, v0 + 2.0), v0 + 3.0)
+        reach = s0 + _ramp(v0, np.full_like(v0, 1.5), v_up, t[-1:])[:, 0] + 5.0
+        red, caution = self._signal_lanes(history)
+        r_match, r_route = [], []
+        for m in range(len(lane)):
+            routes = idx.routes_from(int(lane[m]), float(reach[m]), self.max_routes)
+            r_match.extend([m] * len(routes))
+            r_route.extend(routes)
+        r_match = np.asarray(r_match, dtype=np.int64)
+        r_route = np.asarray(r_route, dtype=np.int64)
+        # First stop ahead per row: the stops of each used route (arc length, kind), padded.
+        used, r_inv = np.unique(r_route, return_inverse=True)
+        stops = [self._route_stops(idx, int(r), red, caution) for r in used]
+        width = max(1, max(len(st[0]) for st in stops))
+        stop_s = np.full((len(used), width), np.inf)
+        stop_k = np.zeros((len(used), width), dtype=np.int64)
+        for i, (ss, kk_) in enumerate(stops):
+            stop_s[i, :len(ss)], stop_k[i, :len(ss)] = ss, kk_
+        margin = 0.5 * length[r_match] + 0.5
+        d_all = stop_s[r_inv.reshape(-1)] - (s0[r_match] + margin)[:, None]   # [R, width]
+        d_all = np.where(d_all > -1.0, d_all, np.inf)
+        first = np.argmin(d_all, axis=1)
+        rows = np.arange(len(r_match))
+        d_stop = d_all[rows, first]                          # distance center -> stop (m)
+        stop_kind = np.where(np.isfinite(d_stop), stop_k[r_inv.reshape(-1)][rows, first], 0)
+        # stop_kind: 0 none, 1 red light, 2 caution light, 3 stop sign
+        return r_match, r_route, d_stop, stop_kind, v_up
 
     @staticmethod
     def _signal_lanes(history: SceneHistory) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
