@@ -28,6 +28,12 @@ def _lane_graph(**options):
     return LaneGraphProposal(**options)
 
 
+def _idm(**options):
+    from mps_opt.proposals.idm import IDMProposal
+
+    return IDMProposal(**options)
+
+
 def _learned(**options):
     from mps_opt.proposals.learned import LearnedProposal
 
@@ -37,6 +43,7 @@ def _learned(**options):
 BUILTIN: dict[str, Callable[..., ProposalModel]] = {
     "constant_velocity": _constant_velocity,
     "lane_graph": _lane_graph,
+    "idm": _idm,
     "learned": _learned,
 }
 

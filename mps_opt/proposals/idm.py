@@ -1,0 +1,572 @@
+"""Interaction-aware proposals: lane-graph routes driven by the Intelligent Driver Model.
+
+For every vehicle and cyclist of every distinct scene state among the K rollouts (equal
+rollouts cost one):
+
+1. Lanes and routes as :mod:`~mps_opt.proposals.lane_graph` finds them (the same lane
+   matching, successor routes and first red light / stop sign ahead per route).
+2. Parked: an agent slower than ``stopped_speed`` with no lane match, or farther than
+   ``parked_lateral`` from every matched lane centre, gets one ``stay`` mode.
+3. Predicted paths of all agents (pedestrians included): agents on a lane move along the
+   route of their best lane match at their current speed, the others in a straight line
+   at their current velocity; agents at rest are a single point. Paths are points every
+   ``interaction.path_step`` m, each with its arrival time.
+4. Virtual leaders per route of agent i, from the points of every other agent m's path
+   that lie on the route ahead of i (lateral offset from the lane centre within the two
+   half widths + ``lateral_margin``, or the two half widths for pedestrians), oncoming
+   points (angle to the route above ``opposite_heading``) left out. Grouped per (route, m)
+   and classified by m's earliest point there:
+
+   - *leader*: m is on the route now, heading along it (angle below ``same_heading``) and
+     ahead of i's front. It is predicted at its current speed along the route, braking at
+     its current deceleration (up to ``max_leader_decel``) when it is braking now; its rear
+     bumper is the leader position.
+   - *merging* (heading along the route, reaching it later) or *crossing* (any other
+     angle): m reaches the zone at t_m (its first point on the route), i at
+     t_i = distance to the zone / max(v_i, ``min_arrival_speed``). i yields when m arrives
+     clearly first (t_m < t_i - ``time_margin``), or on a tie when m has right of way: m
+     is in the zone already, or i turns left (heading change above ``turn_angle`` before
+     the zone) and m does not, or else m arrives first (within ``tie_seconds``: the one
+     coming from the right goes first). An agent already in the zone never yields. A yielding agent gets a virtual stopped leader ``yield_margin`` before the
+     zone: for a crossing until m has left it (its last point there) +
+     ``clear_buffer``, for ever if m is at rest; for a merge until m merges, then moving
+     on at m's speed.
+   - a binding stop ahead (a red light, or a stop sign while moving, needing at most
+     ``stop_decel`` of braking; a yellow light needing at most ``caution_decel``) is a
+     stopped leader at the stop point, so that the box front halts at the line as in
+     lane_graph.
+
+   The route's leader at every step is the nearest of them.
+5. Longitudinal profiles: the IDM along the route, integrated with the scene's step dt
+   over the horizon, vectorized over (scenes, agents, routes, parameter sets)::
+
+       a = a_max [1 - (v / v0)^delta - (s* / s)^2],   s* = s0 + v T + v dv / (2 sqrt(a_max b))
+
+   with s the bumper-to-bumper gap to the leader and dv = v - v_leader. The free-road
+   term brakes at most at b (an agent above its desired speed eases off), the total at
+   most at b_max; speeds stay >= 0. Each route gets ``param_sets`` parameter sets drawn
+   uniformly from the per-type ranges of the preset: the desired speed v0 is a factor of
+   the lane's speed limit (``default_speed_limit`` when unknown) or, for the first
+   ``current_share`` of the sets of a moving agent, of its current speed; T, a_max, b
+   drawn likewise, s0, delta fixed.
+6. Anchors: the route centreline at the integrated arc length plus the agent's initial
+   offset from the centreline, blended out over ``blend_seconds`` (as lane_graph).
+7. Probabilities: lane weight as lane_graph (split evenly over the lane's routes), split
+   evenly over the parameter sets; an agent at rest on a lane stays with probability
+   1 - ``start_prior`` and starts (the IDM modes) with ``start_prior``; plus one
+   constant-velocity mode of weight ``cv_weight``. Each joint sample draws one mode per
+   agent independently; log_prob is the sum of the drawn modes' log probabilities.
+
+Pedestrians, other types and moving agents without a lane match: perturbed constant
+velocity, as lane_graph. Defaults live in ``idm.yaml`` beside this module; options given
+to the constructor override them key by key and are validated (ConfigError naming the
+key). Deterministic for a given generator state.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from typing import Annotated, Any
+
+import numpy as np
+import yaml
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
+
+from mps_opt.data.types import ObjectType
+from mps_opt.errors import ConfigError
+from mps_opt.proposals.base import ProposalSet
+from mps_opt.proposals.constant_velocity import constant_velocity_anchors
+from mps_opt.proposals.lane_graph import (LaneGraphProposal, _group_logsumexp, _interp_routes,
+                                          _smoothstep)
+from mps_opt.proposals.map_index import MapIndex, map_index
+from mps_opt.scene import SceneHistory
+
+_VEH, _PED, _CYC = int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST)
+_MAX_PATH_POINTS = 160     # per agent: caps the predicted path at 160 x path_step
+_LEADER_QUERY_K = 48       # lane points per path point (nearest first)
+
+
+# ------------------------------------------------------------------ options
+def _as_range(x: Any) -> Any:
+    if isinstance(x, (int, float)) and not isinstance(x, bool):
+        return (float(x), float(x))
+    return x
+
+
+def _ordered(r: tuple[float, float]) -> tuple[float, float]:
+    if not 0 <= r[0] <= r[1]:
+        raise ValueError(f"expected 0 <= lo <= hi, got [{r[0]}, {r[1]}]")
+    return r
+
+
+Range = Annotated[tuple[float, float], BeforeValidator(_as_range), AfterValidator(_ordered)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AgentParams(_Strict):
+    """IDM parameters of one agent type (see ``idm.yaml``)."""
+
+    v0_limit_factor: Range
+    v0_current_factor: Range
+    current_share: float = Field(ge=0, le=1)
+    T: Range
+    s0: float = Field(ge=0)
+    a_max: Range
+    b: Range
+    delta: float = Field(gt=0)
+    b_max: float = Field(gt=0)
+    stop_decel: float = Field(gt=0)
+    caution_decel: float = Field(ge=0)
+
+
+class InteractionParams(_Strict):
+    lateral_margin: float = Field(ge=0)
+    same_heading: float = Field(gt=0, le=np.pi)
+    opposite_heading: float = Field(gt=0, le=np.pi)
+    time_margin: float = Field(ge=0)
+    tie_seconds: float = Field(ge=0)
+    yield_margin: float = Field(ge=0)
+    clear_buffer: float = Field(ge=0)
+    path_step: float = Field(gt=0)
+    min_arrival_speed: float = Field(gt=0)
+    turn_angle: float = Field(ge=0)
+    max_leader_decel: float = Field(ge=0)
+
+
+class IDMOptions(_Strict):
+    """All options of :class:`IDMProposal`; ``lane_graph`` holds options of the lane
+    matching and routes (fields of :class:`LaneGraphProposal`)."""
+
+    param_sets: int = Field(ge=1, le=64)
+    cv_weight: float = Field(gt=0, lt=1)
+    start_prior: float = Field(gt=0, lt=1)
+    blend_seconds: float = Field(ge=0)
+    stopped_speed: float = Field(ge=0)
+    parked_lateral: float = Field(ge=0)
+    default_speed_limit: float = Field(gt=0)
+    interaction: InteractionParams
+    vehicle: AgentParams
+    cyclist: AgentParams
+    lane_graph: dict[str, Any] = Field(default_factory=dict)
+
+
+def default_options() -> dict[str, Any]:
+    """The shipped defaults (``mps_opt/proposals/idm.yaml``) as a plain dict."""
+    text = importlib.resources.files("mps_opt.proposals").joinpath("idm.yaml").read_text()
+    return yaml.safe_load(text)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``, nested mappings merged key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _ragged(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(group, position within group) of every element of groups of ``counts`` [G]."""
+    counts = np.asarray(counts, dtype=np.int64)
+    group = np.repeat(np.arange(len(counts)), counts)
+    within = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    return group, within
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+class IDMProposal:
+    """See the module docstring. Distances m, speeds m/s, accelerations m/s^2, times s."""
+
+    name = "idm"
+
+    def __init__(self, **options: Any):
+        try:
+            self.options = IDMOptions.model_validate(_merge(default_options(), options))
+        except ValidationError as e:
+            err = e.errors()[0]
+            key = ".".join(str(x) for x in err["loc"])
+            raise ConfigError(f"proposal 'idm': option {key!r}: {err['msg']}") from None
+        o = self.options
+        try:
+            self._lanes = LaneGraphProposal(**{"cv_weight": o.cv_weight, "start_prior": o.start_prior,
+                                               "blend_seconds": o.blend_seconds, **o.lane_graph})
+        except TypeError as e:
+            raise ConfigError(f"proposal 'idm': option 'lane_graph': {e}") from None
+
+    # ------------------------------------------------------------------ main
+    def propose(self, history: SceneHistory, horizon: int, num_samples: int,
+                rng: np.random.Generator) -> ProposalSet:
+        K, N, F, J = history.num_rollouts, history.num_agents, int(horizon), int(num_samples)
+        # The draws lane_graph makes, first and of fixed shape; parameter draws follow.
+        uniform = rng.random((K, N, J))
+        noise = rng.standard_normal((2, K, J, N))
+        idx = map_index(history.scenario)
+        types = np.asarray(history.agent_type)
+        laneish = np.isin(types, (_VEH, _CYC))
+        if not laneish.any() or idx.lane_tree is None:
+            return self._lanes._assemble(history, F, J, uniform, noise, None)
+        # Distinct scene states among the rollouts (all equal at the first replan).
+        now = np.concatenate([history.xy[:, :, -1], history.velocity[:, :, -1],
+                              history.heading[:, :, -1, None]], -1).reshape(K, -1)
+        _, first_k, scene_of = np.unique(now, axis=0, return_index=True, return_inverse=True)
+        scene_of = scene_of.reshape(-1)
+        modes = self._modes(idx, history, first_k, F, rng)
+        kk, nn = np.nonzero(np.broadcast_to(laneish, (K, N)))
+        owned = None if modes is None else (kk, nn, scene_of[kk] * N + nn, len(first_k) * N, modes)
+        return self._lanes._assemble(history, F, J, uniform, noise, owned)
+
+    # ------------------------------------------------------------ the modes
+    def _modes(self, idx: MapIndex, history: SceneHistory, first_k: np.ndarray, F: int,
+               rng: np.random.Generator):
+        """Modes of the owners o = g * N + n (scene g = rollout first_k[g], agent n):
+        (owner [M] sorted, log prob [M] normalized per owner, anchors [M, F, 2]), None
+        when no owner has a mode."""
+        o_ = self.options
+        N, G, dt = history.num_agents, len(first_k), history.dt
+        t = dt * np.arange(1, F + 1)
+        # Per owner [O]: state at "now".
+        pos = history.xy[first_k, :, -1].reshape(-1, 2)
+        vel = history.velocity[first_k, :, -1].reshape(-1, 2)
+        hdg = history.heading[first_k, :, -1].reshape(-1)
+        speed = np.linalg.norm(vel, axis=1)
+        accel = _longitudinal_accel(history, first_k).reshape(-1)
+        agent = np.tile(np.arange(N), G)
+        typ = np.asarray(history.agent_type)[agent]
+        length, width = history.length[agent], history.width[agent]
+        moving = speed >= o_.stopped_speed
+        laneish = np.flatnonzero(np.isin(typ, (_VEH, _CYC)))
+
+        # 1. Lane matches and routes once per distinct agent state.
+        state = np.stack([agent[laneish].astype(np.float64), pos[laneish, 0], pos[laneish, 1],
+                          vel[laneish, 0], vel[laneish, 1], hdg[laneish]], 1)
+        _, u_first, u_of = np.unique(state, axis=0, return_index=True, return_inverse=True)
+        u_of = u_of.reshape(-1)
+        uo = laneish[u_first]                                  # one owner per distinct state
+        U = len(uo)
+        matched = self._lanes._match_lanes(idx, pos[uo], vel[uo], hdg[uo], typ[uo])
+        if matched is None:
+            m_u = m_lane = np.zeros(0, dtype=np.int64)
+            m_s0 = m_lw = m_lat = np.zeros(0)
+        else:
+            m_u, m_lane, m_s0, m_lw, m_lat = matched
+        min_lat = np.full(U, np.inf)
+        np.minimum.at(min_lat, m_u, np.abs(m_lat))
+        # 2. Parked: at rest, off every lane.
+        parked_u = ~moving[uo] & (min_lat > o_.parked_lateral)
+        keep = ~parked_u[m_u]
+        m_u, m_lane, m_s0, m_lw = m_u[keep], m_lane[keep], m_s0[keep], m_lw[keep]
+        if len(m_u):
+            r_match, r_route, d_stop, stop_kind, _ = self._lanes._route_rows(
+                idx, history, m_lane, m_s0, speed[uo][m_u], length[uo][m_u], t)
+        else:
+            r_match = r_route = stop_kind = np.zeros(0, dtype=np.int64)
+            d_stop = np.zeros(0)
+        r_u = m_u[r_match]
+        r_lw = m_lw[r_match] - np.log(np.bincount(r_match, minlength=len(m_u))[r_match])
+        r_s0 = m_s0[r_match]
+        r_limit = idx.lane_speed_limit[m_lane[r_match]]
+        u_start = np.searchsorted(r_u, np.arange(U))
+        u_count = np.bincount(r_u, minlength=U)
+
+        # Expand the rows to owners: row e of owner e_owner is unique row e_row.
+        own_u = u_of                                           # laneish owner -> state
+        grp, within = _ragged(u_count[own_u])
+        e_owner = laneish[grp]
+        e_row = u_start[own_u][grp] + within
+        E = len(e_owner)
+
+        # 3. Predicted paths of every owner.
+        best_row = np.full(len(pos), -1)
+        has_route = u_count[own_u] > 0
+        best_row[laneish[has_route]] = u_start[own_u][has_route]
+        p_owner, p_time, p_xy, p_dir = self._paths(idx, pos, vel, hdg, speed, moving, best_row,
+                                                    r_route, r_s0, F * dt)
+
+        # 4. Virtual leaders of every row, then the nearest per step.
+        tk = dt * np.arange(F)                                 # times of the IDM updates
+        lead_b, lead_v = self._leaders(idx, G, N, e_owner, e_row, r_route, r_s0, r_limit,
+                                       d_stop, stop_kind, pos, hdg, speed, accel, typ, length,
+                                       width, moving, p_owner, p_time, p_xy, p_dir, tk)
+
+        # 5. IDM per (row, parameter set).
+        P = o_.param_sets
+        e_typ = typ[e_owner]
+        prm = {k: np.where(e_typ == _CYC, getattr(o_.cyclist, k), getattr(o_.vehicle, k))
+               for k in ("s0", "delta", "b_max", "current_share")}
+        draws = rng.random((5, E, P))
+
+        def draw(key: str, u: np.ndarray) -> np.ndarray:
+            lo = np.where(e_typ == _CYC, getattr(o_.cyclist, key)[0], getattr(o_.vehicle, key)[0])
+            hi = np.where(e_typ == _CYC, getattr(o_.cyclist, key)[1], getattr(o_.vehicle, key)[1])
+            return lo[:, None] + (hi - lo)[:, None] * u
+
+        v_i = speed[e_owner]
+        limit = np.where(r_limit[e_row] > 0, r_limit[e_row], o_.default_speed_limit)
+        use_cur = (np.arange(P)[None, :] < np.round(prm["current_share"] * P)[:, None]) \
+            & moving[e_owner][:, None]
+        v0 = np.where(use_cur, draw("v0_current_factor", draws[0]) * v_i[:, None],
+                      draw("v0_limit_factor", draws[1]) * limit[:, None])
+        v0 = np.maximum(v0, 0.5)
+        T, a_max, b = draw("T", draws[2]), draw("a_max", draws[3]), np.maximum(draw("b", draws[4]), 0.1)
+        front0 = r_s0[e_row] + 0.5 * length[e_owner]
+        s_idm = _integrate_idm(v_i, v0, T, a_max, b, prm["s0"], prm["delta"], prm["b_max"],
+                               lead_b - front0[:, None], lead_v, dt)     # [E, P, F]
+
+        # 6. Anchors along the routes.
+        route_m = np.repeat(r_route[e_row], P)
+        s_query = (r_s0[e_row][:, None, None] + s_idm).reshape(E * P, F)
+        center = _interp_routes(idx, route_m, s_query) if E else np.zeros((0, F, 2))
+        c0 = _interp_routes(idx, r_route[e_row], r_s0[e_row][:, None])[:, 0] if E else np.zeros((0, 2))
+        offset = np.repeat(pos[e_owner] - c0, P, axis=0)
+        w = 1.0 - _smoothstep(t / max(o_.blend_seconds, 1e-6))
+        m_anchor = center + offset[:, None, :] * w[None, :, None]
+        m_owner = np.repeat(e_owner, P)
+        start = np.where(moving[e_owner], 0.0, np.log(o_.start_prior))
+        m_logp = np.repeat(r_lw[e_row] + start - np.log(P), P) + np.log1p(-o_.cv_weight)
+
+        # 7. Stay for owners at rest on a lane, constant velocity for every lane owner,
+        # a single stay mode for parked owners.
+        lane_owner = np.unique(e_owner)
+        rest = lane_owner[~moving[lane_owner]]
+        parked = laneish[parked_u[own_u]]
+        direction = np.where((speed > 0.2)[:, None], vel / np.maximum(speed, 1e-9)[:, None],
+                             np.stack([np.cos(hdg), np.sin(hdg)], -1))
+        cv = constant_velocity_anchors(pos[lane_owner], speed[lane_owner], direction[lane_owner], F, dt)
+        stay_owner = np.concatenate([rest, parked])
+        stay = np.broadcast_to(pos[stay_owner][:, None], (len(stay_owner), F, 2))
+        m_owner = np.concatenate([m_owner, lane_owner, stay_owner])
+        if not len(m_owner):
+            return None
+        m_logp = np.concatenate([m_logp, np.full(len(lane_owner), np.log(o_.cv_weight)),
+                                 np.full(len(rest), np.log1p(-o_.start_prior) + np.log1p(-o_.cv_weight)),
+                                 np.zeros(len(parked))])
+        m_anchor = np.concatenate([m_anchor, cv, stay])
+        order = np.argsort(m_owner, kind="stable")
+        m_owner, m_logp, m_anchor = m_owner[order], m_logp[order], m_anchor[order]
+        m_logp = m_logp - _group_logsumexp(m_logp, m_owner, G * N)[m_owner]
+        return m_owner, m_logp, m_anchor
+
+    # ------------------------------------------------------ predicted paths
+    def _paths(self, idx, pos, vel, hdg, speed, moving, best_row, r_route, r_s0, horizon_s):
+        """Points of every owner's predicted path: (owner [Q], arrival time [Q] (s), xy
+        [Q, 2], unit direction [Q, 2]); along the best route's centreline at the current
+        speed for owners with one, else straight at the current velocity; one point for
+        owners at rest."""
+        step = self.options.interaction.path_step
+        n_pts = np.where(moving, np.minimum(np.ceil(speed * horizon_s / step), _MAX_PATH_POINTS) + 1, 1)
+        owner, k = _ragged(n_pts.astype(np.int64))
+        d = k * step
+        p_time = d / np.maximum(speed[owner], 1e-9)
+        direction = np.where((speed > 0.2)[:, None], vel / np.maximum(speed, 1e-9)[:, None],
+                             np.stack([np.cos(hdg), np.sin(hdg)], -1))
+        xy = pos[owner] + direction[owner] * d[:, None]
+        dirs = direction[owner].copy()
+        on = (best_row[owner] >= 0) & moving[owner]
+        if on.any():
+            row = best_row[owner[on]]
+            s = (r_s0[row] + d[on])[:, None]
+            a = _interp_routes(idx, r_route[row], s)[:, 0]
+            b = _interp_routes(idx, r_route[row], s + 0.5)[:, 0]
+            tan = b - a
+            xy[on] = a
+            dirs[on] = tan / np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
+        return owner, p_time, xy, dirs
+
+    # ------------------------------------------------------- virtual leaders
+    def _leaders(self, idx, G, N, e_owner, e_row, r_route, r_s0, r_limit, d_stop, stop_kind,
+                 pos, hdg, speed, accel, typ, length, width, moving, p_owner, p_time, p_xy,
+                 p_dir, tk):
+        """Nearest virtual leader per row and IDM step: (rear bumper arc length [E, F]
+        (m, inf: none), speed [E, F] (m/s))."""
+        it = self.options.interaction
+        E, F = len(e_owner), len(tk)
+        L = len(idx.lane_ids)
+        ent_e, ent_b, ent_v = [], [], []
+
+        # Stop lines: a stopped leader at the stop point, shifted by s0 so that the box
+        # front comes to rest at the line (IDM keeps s0 to a leader at rest).
+        e_typ = typ[e_owner]
+        sec = lambda k: np.where(e_typ == _CYC, getattr(self.options.cyclist, k),  # noqa: E731
+                                 getattr(self.options.vehicle, k))
+        v_i = speed[e_owner]
+        ds = d_stop[e_row]
+        kind = stop_kind[e_row]
+        need = v_i ** 2 / np.maximum(2 * np.maximum(ds, 0.0), 0.2)
+        binding = np.isfinite(ds) & (((kind == 1) & (need <= sec("stop_decel")))
+                                     | ((kind == 3) & moving[e_owner] & (need <= sec("stop_decel")))
+                                     | ((kind == 2) & (need <= sec("caution_decel"))))
+        sb = np.flatnonzero(binding)
+        ent_e.append(sb)
+        stop_b = r_s0[e_row[sb]] + ds[sb] + 0.5 * length[e_owner[sb]] + sec("s0")[sb]
+        ent_b.append(np.broadcast_to(stop_b[:, None], (len(sb), F)))
+        ent_v.append(np.zeros((len(sb), F)))
+
+        # Path points near lane points: (point, lane) pairs, nearest lane point each.
+        ok_len = len(idx.pt_xy)
+        r_max = 0.5 * float(width.max(initial=0.0)) * 2 + it.lateral_margin
+        kq = min(_LEADER_QUERY_K, ok_len)
+        dist, pt = idx.lane_tree.query(p_xy, k=kq, distance_upper_bound=r_max)
+        dist, pt = dist.reshape(len(p_xy), kq), pt.reshape(len(p_xy), kq)
+        qp, qk = np.nonzero(pt < ok_len)
+        pt = pt[qp, qk]
+        lane = idx.pt_lane[pt]
+        _, first = np.unique(qp * L + lane, return_index=True)   # row-major: nearest first
+        qp, pt, lane = qp[first], pt[first], lane[first]
+        tan = idx.pt_tangent[pt]
+        rel = p_xy[qp] - idx.pt_xy[pt]
+        s_lane = idx.pt_s[pt] + (rel * tan).sum(1)
+        lat = np.abs(tan[:, 0] * rel[:, 1] - tan[:, 1] * rel[:, 0])
+        cos = (p_dir[qp] * tan).sum(1)
+        keep = cos > np.cos(it.opposite_heading)
+        qp, lane, s_lane, lat, cos, tan = qp[keep], lane[keep], s_lane[keep], lat[keep], cos[keep], tan[keep]
+
+        # Join with the rows' route lanes on (scene, lane).
+        used, ru = np.unique(r_route[e_row], return_inverse=True)
+        ru = ru.reshape(-1)
+        rl_count = np.array([len(idx.routes[r].lanes) for r in used], dtype=np.int64)
+        rl_lane = np.concatenate([np.asarray(idx.routes[r].lanes, dtype=np.int64) for r in used]) \
+            if len(used) else np.zeros(0, dtype=np.int64)
+        rl_start = np.concatenate([idx.routes[r].lane_start_s for r in used]) if len(used) else np.zeros(0)
+        rl_off = np.cumsum(rl_count) - rl_count
+        x_e, x_w = _ragged(rl_count[ru])
+        x_i = rl_off[ru][x_e] + x_w
+        x_key = (e_owner[x_e] // N) * L + rl_lane[x_i]
+        order = np.argsort(x_key, kind="stable")
+        x_key, x_e, x_start = x_key[order], x_e[order], rl_start[x_i][order]
+        q_owner = p_owner[qp]
+        q_key = (q_owner // N) * L + lane
+        lo = np.searchsorted(x_key, q_key, "left")
+        hi = np.searchsorted(x_key, q_key, "right")
+        pq, pw = _ragged(hi - lo)
+        px = lo[pq] + pw
+        pe, pm = x_e[px], q_owner[pq]                            # pair: row, other owner
+        pi = e_owner[pe]
+        s_c = x_start[px] + s_lane[pq]
+        ahead = s_c - r_s0[e_row[pe]] - 0.5 * length[pi]
+        tol = 0.5 * (width[pi] + width[pm]) + np.where(typ[pm] == _PED, 0.0, it.lateral_margin)
+        reach = tk[-1] * np.maximum(speed[pi] + 3.0, 1.2 * np.where(r_limit[e_row[pe]] > 0, r_limit[e_row[pe]], self.options.default_speed_limit)) + 10.0
+        # Points up to 30 m behind i are kept to recognize agents following i on its route.
+        keep = (pm != pi) & (lat[pq] <= tol) & (ahead > -(length[pi] + 30.0)) & (ahead < reach)
+        pe, pm, pq, s_c, ahead = pe[keep], pm[keep], pq[keep], s_c[keep], ahead[keep]
+        ptime = p_time[qp[pq]]
+
+        # Group per (row, other owner): the earliest point decides the kind; the zone is
+        # made of the points not behind i's rear.
+        gkey = pe.astype(np.int64) * (G * N) + pm
+        order = np.lexsort((ahead, ptime, gkey))
+        gkey, pe, pm, pq, ahead, ptime = (a[order] for a in (gkey, pe, pm, pq, ahead, ptime))
+        head = np.flatnonzero(np.concatenate([[True], np.diff(gkey) != 0])) if len(gkey) else np.zeros(0, np.int64)
+        if len(head):
+            ge, gm, gq = pe[head], pm[head], pq[head]
+            t_first, ahead_first = ptime[head], ahead[head]
+            gi = e_owner[ge]
+            zone = ahead >= -length[e_owner[pe]]
+            ahead_min = np.minimum.reduceat(np.where(zone, ahead, np.inf), head)
+            t_in = np.minimum.reduceat(np.where(zone, ptime, np.inf), head)
+            t_out = np.where(moving[gm], np.maximum.reduceat(np.where(zone, ptime, -np.inf), head), np.inf)
+            same = cos[gq] >= np.cos(it.same_heading)
+            front0 = r_s0[e_row[ge]] + 0.5 * length[gi]
+            # On i's route heading along it: ahead of i's front now (a leader), or behind /
+            # beside i (following it: ignored), or joining it later ahead of i (merging).
+            leader = same & (t_first == 0) & (ahead_first > 0)
+            follows = same & ((ahead_first <= 0) | (t_first == 0))
+            t_i = ahead_min / np.maximum(speed[gi], it.min_arrival_speed)
+            route_dir = np.arctan2(tan[gq, 1], tan[gq, 0])
+            i_left = _wrap(route_dir - hdg[gi]) > it.turn_angle
+            m_left = _wrap(np.arctan2(p_dir[qp[gq], 1], p_dir[qp[gq], 0]) - hdg[gm]) > it.turn_angle
+            # Equal arrivals (within tie_seconds): the agent coming from the right goes first.
+            rel = pos[gm] - pos[gi]
+            m_right = np.cos(hdg[gi]) * rel[:, 1] - np.sin(hdg[gi]) * rel[:, 0] < 0
+            with np.errstate(invalid="ignore"):
+                first_in = (t_in < t_i - it.tie_seconds) | ((np.abs(t_in - t_i) <= it.tie_seconds) & m_right)
+            m_prio = (t_in == 0) | (i_left & ~m_left) | ((i_left == m_left) & first_in)
+            with np.errstate(invalid="ignore"):   # inf - inf where no zone point: no yield
+                yields = ~follows & np.isfinite(ahead_min) & (ahead_min > 0) & (
+                    (t_in < t_i - it.time_margin) | ((np.abs(t_in - t_i) <= it.time_margin) & m_prio))
+
+            # Leaders: rear bumper at constant speed along the route, braking extrapolated.
+            a = np.flatnonzero(leader)
+            v_l = speed[gm[a]] * np.clip(cos[gq[a]], 0.0, 1.0)
+            dec = np.clip(-accel[gm[a]], 0.0, it.max_leader_decel)
+            t_stop = np.where(dec > 0, v_l / np.maximum(dec, 1e-9), np.inf)
+            tt = np.minimum(tk[None, :], t_stop[:, None])
+            x_l = v_l[:, None] * tt - 0.5 * dec[:, None] * tt * tt
+            ent_e.append(ge[a])
+            ent_b.append(front0[a, None] + ahead_first[a, None] - 0.5 * length[gm[a], None] + x_l)
+            ent_v.append(v_l[:, None] - dec[:, None] * tt)
+            # Merging agents i yields to: stopped at the merge point, then at their speed.
+            mg = np.flatnonzero(yields & same)
+            after = np.maximum(tk[None, :] - t_in[mg, None], 0.0)
+            ent_e.append(ge[mg])
+            ent_b.append(front0[mg, None] + ahead_first[mg, None] - 0.5 * length[gm[mg], None]
+                         + speed[gm[mg], None] * after)
+            ent_v.append(np.where(tk[None, :] >= t_in[mg, None], speed[gm[mg], None], 0.0))
+            # Crossing agents i yields to: a stopped leader before the zone until it is clear.
+            cr = np.flatnonzero(yields & ~same)
+            blocked = tk[None, :] < (t_out[cr] + it.clear_buffer)[:, None]
+            ent_e.append(ge[cr])
+            ent_b.append(np.where(blocked, (front0[cr] + ahead_min[cr] - it.yield_margin)[:, None], np.inf))
+            ent_v.append(np.zeros((len(cr), F)))
+
+        # Nearest leader per (row, step).
+        ent_e = np.concatenate(ent_e)
+        lead_b = np.full((E, F), np.inf)
+        lead_v = np.zeros((E, F))
+        if len(ent_e):
+            ent_b, ent_v = np.concatenate(ent_b), np.concatenate(ent_v)
+            order = np.argsort(ent_e, kind="stable")
+            ent_e, ent_b, ent_v = ent_e[order], ent_b[order], ent_v[order]
+            rows, start = np.unique(ent_e, return_index=True)
+            b_min = np.minimum.reduceat(ent_b, start, axis=0)
+            grp = np.searchsorted(rows, ent_e)
+            v_sel = np.where(ent_b == b_min[grp], ent_v, np.inf)
+            v_min = np.minimum.reduceat(v_sel, start, axis=0)
+            lead_b[rows] = b_min
+            lead_v[rows] = np.where(np.isfinite(b_min), v_min, 0.0)
+        return lead_b, lead_v
+
+
+def _longitudinal_accel(history: SceneHistory, first_k: np.ndarray, steps: int = 5) -> np.ndarray:
+    """[G, N] change of speed over the last ``steps`` history steps per second (m/s^2),
+    0 where the history is shorter or not valid."""
+    H = history.xy.shape[2]
+    if H <= steps:
+        return np.zeros((len(first_k), history.num_agents))
+    v = np.linalg.norm(history.velocity[first_k][:, :, [-1 - steps, -1]], axis=-1)
+    ok = history.valid[first_k][:, :, [-1 - steps, -1]].all(-1)
+    return np.where(ok, (v[..., 1] - v[..., 0]) / (steps * history.dt), 0.0)
+
+
+def _integrate_idm(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
+    """Arc length travelled [E, P, F] (m) under the IDM. v_init [E] (m/s); v0, T, a_max,
+    b [E, P]; s0, delta, b_max [E]; gap0 [E, F] leader rear minus the agent's initial
+    front position at each step (m, inf: no leader), v_lead [E, F] (m/s); dt (s).
+    Ballistic update: a speed that would turn negative within the step stops the agent
+    there."""
+    E, P = v0.shape
+    F = gap0.shape[1]
+    out = np.empty((E, P, F))
+    s = np.zeros((E, P))
+    v = np.broadcast_to(v_init[:, None], (E, P)).astype(np.float64)
+    root = 2.0 * np.sqrt(a_max * b)
+    s0, delta, b_max = s0[:, None], delta[:, None], b_max[:, None]
+    for k in range(F):
+        gap = gap0[:, k, None] - s
+        dv = v - v_lead[:, k, None]
+        s_star = s0 + np.maximum(v * T + v * dv / root, 0.0)
+        free = np.maximum(a_max * (1.0 - (v / v0) ** delta), -b)
+        with np.errstate(invalid="ignore"):
+            inter = a_max * (s_star / np.maximum(gap, 0.1)) ** 2
+        acc = np.maximum(free - np.where(np.isfinite(gap), inter, 0.0), -b_max)
+        v_new = v + acc * dt
+        stop = v_new < 0
+        ds = np.where(stop, 0.5 * v * v / np.maximum(-acc, 1e-9), 0.5 * (v + v_new) * dt)
+        v = np.maximum(v_new, 0.0)
+        s = s + ds
+        out[..., k] = s
+    return out
