@@ -30,7 +30,7 @@ class NoPropose:
 
 
 def test_builtins_listed():
-    assert set(available_proposals()) == {"constant_velocity", "lane_graph", "learned"}
+    assert set(available_proposals()) == {"constant_velocity", "lane_graph", "idm", "learned"}
 
 
 def test_plugin_loaded_by_import_path_and_used():

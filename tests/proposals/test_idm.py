@@ -1,0 +1,174 @@
+import numpy as np
+import pytest
+
+from mps_opt.data.types import SignalState
+from mps_opt.errors import ConfigError
+from mps_opt.proposals import build_proposal
+from mps_opt.proposals.idm import IDMProposal, default_options
+from mps_opt.proposals.lane_graph import LaneGraphProposal
+from mps_opt.scene import initial_history
+
+from .scenes import PED, VEH, Lane, make_scenario, straight
+
+LEN = 4.5  # box length of every agent of make_scenario (m)
+
+
+def _crossing_lanes():
+    ys = np.arange(-100, 100.01, 0.5)
+    north = np.stack([np.zeros_like(ys), ys, np.zeros_like(ys)], -1)
+    return [Lane(id=1, points=straight(-100, 100), speed_limit_mph=25),
+            Lane(id=2, points=north, speed_limit_mph=25)]
+
+
+def test_follower_stops_behind_a_braking_leader_with_gap_s0():
+    # Leader 40 m ahead at 10 m/s, braking at 3 m/s^2 over the last second; follower at 12 m/s.
+    sc = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=35)],
+                       [(40.0, 0.0, 0.0, 10.0, VEH), (0.0, 0.0, 0.0, 12.0, VEH)])
+    h = initial_history(sc, np.arange(2), 1)
+    vel = h.velocity.copy()
+    back = (vel.shape[2] - 1 - np.arange(vel.shape[2])) * 0.1      # s before "now"
+    vel[0, 0, :, 0] = 10.0 + 3.0 * back
+    h = h.replace(velocity=vel)
+    ps = IDMProposal(cv_weight=1e-6).propose(h, 80, 60, np.random.default_rng(0))
+    follower = ps.anchors[0, :, 1, :, 0]                             # [J, F] x (m)
+    # The leader is predicted to stop after 10 / 3 s at 40 + 10^2 / 6 m (its rear 2.25 m less).
+    rear = 40.0 + 100.0 / 6.0 - LEN / 2
+    gap = rear - (follower + LEN / 2)
+    s0 = default_options()["vehicle"]["s0"]
+    assert gap.min() >= s0 - 0.05                                    # never closer than s0
+    assert gap[:, -1].max() < s0 + 1.5                               # and comes to rest near it
+    assert np.abs(follower[:, -1] - follower[:, -2]).max() / 0.1 < 1.0    # creeping to rest (IDM)
+    # Without a leader the same follower would not stop (no leader, no red light).
+    alone = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=35)],
+                          [(0.0, 0.0, 0.0, 12.0, VEH)])
+    free = IDMProposal(cv_weight=1e-6).propose(initial_history(alone, np.arange(1), 1), 80, 60,
+                                               np.random.default_rng(0))
+    assert free.anchors[0, :, 0, -1, 0].min() > 60.0
+
+
+def test_follower_converges_to_the_time_gap_behind_a_slower_leader():
+    sc = make_scenario([Lane(id=1, points=straight(-50, 600), speed_limit_mph=35)],
+                       [(40.0, 0.0, 0.0, 8.0, VEH), (0.0, 0.0, 0.0, 12.0, VEH)])
+    h = initial_history(sc, np.arange(2), 1)
+    # Fixed parameters; a desired speed far above the leader's, so the IDM equilibrium gap
+    # s0 + v T / sqrt(1 - (v / v0)^4) is within 1 % of s0 + v T.
+    model = IDMProposal(cv_weight=1e-6, vehicle={"T": 1.5, "a_max": 1.5, "b": 2.0,
+                                                 "current_share": 0.0, "v0_limit_factor": 1.5})
+    F = 250
+    ps = model.propose(h, F, 20, np.random.default_rng(0))
+    follower = ps.anchors[0, :, 1, :, 0]
+    leader = 40.0 + 8.0 * 0.1 * np.arange(1, F + 1)                 # predicted at constant speed
+    gap = leader - LEN - follower
+    assert gap.min() > 2.0
+    np.testing.assert_allclose(gap[:, -1], 2.0 + 8.0 * 1.5, atol=0.5)
+    np.testing.assert_allclose(np.diff(follower[:, -10:], axis=1) / 0.1, 8.0, atol=0.1)
+
+
+def test_parked_off_lane_car_stays_parked():
+    # A car at rest 3 m beside the lane centre, and a car at rest on the lane.
+    sc = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=25)],
+                       [(10.0, 3.0, 0.0, 0.0, VEH), (30.0, 0.0, 0.0, 0.0, VEH)])
+    h = initial_history(sc, np.arange(2), 2)
+    ps = IDMProposal().propose(h, 80, 60, np.random.default_rng(0))
+    np.testing.assert_array_equal(ps.anchors[:, :, 0], np.broadcast_to([10.0, 3.0], ps.anchors[:, :, 0].shape))
+    # The one on the lane mostly stays and sometimes starts (start_prior 0.2).
+    moved = np.linalg.norm(ps.anchors[:, :, 1, -1] - [30.0, 0.0], axis=-1) > 0.5
+    assert 0.0 < moved.mean() <= 0.45
+    # lane_graph lets the parked car drift with perturbed constant velocity.
+    lg = LaneGraphProposal().propose(h, 80, 60, np.random.default_rng(0))
+    assert not np.array_equal(lg.anchors[:, :, 0], ps.anchors[:, :, 0])
+
+
+@pytest.mark.parametrize("xa, yb", [(-30.0, -28.0), (-28.0, -30.0), (-30.0, -30.0)])
+def test_one_of_two_crossing_agents_yields(xa, yb):
+    # A drives east, B north; both reach the crossing at the origin about 3 s from now.
+    sc = make_scenario(_crossing_lanes(), [(xa, 0.0, 0.0, 10.0, VEH), (0.0, yb, np.pi / 2, 10.0, VEH)])
+    h = initial_history(sc, np.arange(2), 1)
+
+    def overlap(model):
+        ps = model.propose(h, 80, 60, np.random.default_rng(0))
+        a, b = ps.anchors[0, :, 0], ps.anchors[0, :, 1]              # [J, F, 2]
+        near = lambda p: np.linalg.norm(p, axis=-1) < 4.0             # noqa: E731 in the crossing
+        return (near(a) & near(b)).any(-1), ps
+
+    both, ps = overlap(IDMProposal(cv_weight=1e-6))
+    assert not both.any()                  # never both in the crossing at the same step
+    # Exactly one of them waits: its time in the crossing comes after the other's.
+    a, b = ps.anchors[0, :, 0], ps.anchors[0, :, 1]
+    t_a = np.argmax(np.linalg.norm(a, axis=-1) < 4.0, axis=-1)
+    t_b = np.argmax(np.linalg.norm(b, axis=-1) < 4.0, axis=-1)
+    assert np.all(t_a > t_b) or np.all(t_b > t_a)
+    # Without interactions they collide in most samples.
+    assert overlap(LaneGraphProposal())[0].mean() > 0.5
+
+
+def test_red_light_is_a_stopped_leader_at_the_stop_point():
+    sc = make_scenario([Lane(id=1, points=straight(-50, 200), speed_limit_mph=30)],
+                       [(0.0, 0.0, 0.0, 10.0, VEH), (5.0, 10.0, 0.0, 1.0, PED)],
+                       lights=[(1, SignalState.STOP, (40.0, 0.0))])
+    h = initial_history(sc, np.arange(2), 1)
+    ps = IDMProposal(cv_weight=1e-6).propose(h, 80, 60, np.random.default_rng(0))
+    front = ps.anchors[0, :, 0, :, 0] + LEN / 2
+    assert front.max() <= 40.0                 # never past the line ...
+    # ... and at rest within 1.5 m before it (IDM halts at 0.5 m before the line, asymptotically)
+    assert np.all(front[:, -1] > 38.0)
+    assert np.abs(front[:, -1] - front[:, -2]).max() / 0.1 < 1.0
+    ped = ps.anchors[0, :, 1, -1]
+    assert ped[:, 0].std() > 0.5               # pedestrians: perturbed constant velocity
+
+
+def test_deterministic_per_seed_with_valid_shapes_on_the_real_scenario(real_scenario):
+    from mps_opt.data.agents import sim_agent_indices
+
+    h = initial_history(real_scenario, sim_agent_indices(real_scenario), 3)
+    xy = h.xy.copy()
+    xy[1] += [2.0, 0.0]                        # rollout 1 diverged
+    h = h.replace(xy=xy)
+    m = build_proposal("idm")
+    a = m.propose(h, 40, 12, np.random.default_rng(5))
+    b = m.propose(h, 40, 12, np.random.default_rng(5))
+    c = m.propose(h, 40, 12, np.random.default_rng(6))
+    np.testing.assert_array_equal(a.anchors, b.anchors)
+    np.testing.assert_array_equal(a.log_prob, b.log_prob)
+    assert not np.array_equal(a.anchors, c.anchors)
+    N = h.num_agents
+    assert a.anchors.shape == (3, 12, N, 40, 2) and a.goals.shape == (3, 12, N, 2)
+    assert a.valid.shape == (3, 12, N) and a.valid.all()
+    assert np.isfinite(a.anchors).all() and np.isfinite(a.log_prob).all() and np.all(a.log_prob <= 0)
+    np.testing.assert_array_equal(a.goals, a.anchors[:, :, :, -1])
+    step = np.linalg.norm(a.anchors[:, :, :, 0] - h.xy[:, None, :, -1], axis=-1)
+    assert step.max() < 3.0                    # each rollout starts from its own state
+    # Rollouts 0 and 2 are the same scene: the same modes, drawn independently.
+    assert not np.array_equal(a.anchors[0], a.anchors[2])
+
+
+def test_log_prob_is_the_sum_of_the_drawn_modes():
+    # One agent per scene: log_prob of a sample is the log probability of its mode; the
+    # probabilities of the distinct samples never sum above one.
+    sc = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=25)],
+                       [(0.0, 0.0, 0.0, 10.0, VEH)])
+    ps = IDMProposal().propose(initial_history(sc, np.arange(1), 1), 80, 400, np.random.default_rng(0))
+    ends, first = np.unique(ps.anchors[0, :, 0, -1].round(6), axis=0, return_index=True)
+    p = np.exp(ps.log_prob[0, first])
+    assert len(ends) == default_options()["param_sets"] + 1     # 8 IDM sets + constant velocity
+    assert p.sum() == pytest.approx(1.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("options, key", [
+    ({"vehicle": {"T": "slow"}}, "vehicle.T"),
+    ({"no_such_key": 1}, "no_such_key"),
+    ({"interaction": {"time_margin": -1}}, "interaction.time_margin"),
+    ({"vehicle": {"a_max": [2.0, 1.0]}}, "vehicle.a_max"),
+])
+def test_bad_options_are_config_errors_naming_the_key(options, key):
+    with pytest.raises(ConfigError, match=f"'{key}"):
+        build_proposal("idm", **options)
+
+
+def test_options_override_the_yaml_defaults_key_by_key():
+    m = build_proposal("idm", vehicle={"T": 1.2}, lane_graph={"max_routes": 2})
+    assert m.options.vehicle.T == (1.2, 1.2)
+    assert m.options.vehicle.s0 == default_options()["vehicle"]["s0"]
+    assert m.options.cyclist.T == tuple(default_options()["cyclist"]["T"])
+    with pytest.raises(ConfigError, match="lane_graph"):
+        build_proposal("idm", lane_graph={"colour": 1})
