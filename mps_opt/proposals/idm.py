@@ -83,7 +83,7 @@ from mps_opt.scene import SceneHistory
 
 _VEH, _PED, _CYC = int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST)
 _MAX_PATH_POINTS = 160     # per agent: caps the predicted path at 160 x path_step
-_LEADER_QUERY_K = 48       # lane points per path point (nearest first)
+_LEADER_QUERY_K = 32       # lane points per path point (nearest first)
 
 
 # ------------------------------------------------------------------ options
@@ -456,9 +456,10 @@ class IDMProposal:
         ptime = p_time[qp[pq]]
 
         # Group per (row, other owner): the earliest point decides the kind; the zone is
-        # made of the points not behind i's rear.
+        # made of the points not behind i's rear. Pairs come in path-point order, which is
+        # time order per owner, so a stable sort by group keeps each group in time order.
         gkey = pe.astype(np.int64) * (G * N) + pm
-        order = np.lexsort((ahead, ptime, gkey))
+        order = np.argsort(gkey, kind="stable")
         gkey, pe, pm, pq, ahead, ptime = (a[order] for a in (gkey, pe, pm, pq, ahead, ptime))
         head = np.flatnonzero(np.concatenate([[True], np.diff(gkey) != 0])) if len(gkey) else np.zeros(0, np.int64)
         if len(head):
@@ -555,14 +556,22 @@ def _integrate_idm(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
     v = np.broadcast_to(v_init[:, None], (E, P)).astype(np.float64)
     root = 2.0 * np.sqrt(a_max * b)
     s0, delta, b_max = s0[:, None], delta[:, None], b_max[:, None]
+    quartic = bool(np.all(delta == 4.0))   # the usual exponent: two squarings, no pow
     for k in range(F):
         gap = gap0[:, k, None] - s
         dv = v - v_lead[:, k, None]
         s_star = s0 + np.maximum(v * T + v * dv / root, 0.0)
-        free = np.maximum(a_max * (1.0 - (v / v0) ** delta), -b)
-        with np.errstate(invalid="ignore"):
-            inter = a_max * (s_star / np.maximum(gap, 0.1)) ** 2
-        acc = np.maximum(free - np.where(np.isfinite(gap), inter, 0.0), -b_max)
+        r = v / v0
+        if quartic:
+            r *= r
+            r *= r
+        else:
+            r = r ** delta
+        free = np.maximum(a_max * (1.0 - r), -b)
+        # No leader: gap = inf, so the interaction term is s_star / inf = 0.
+        inter = s_star / np.maximum(gap, 0.1)
+        inter *= inter
+        acc = np.maximum(free - a_max * inter, -b_max)
         v_new = v + acc * dt
         stop = v_new < 0
         ds = np.where(stop, 0.5 * v * v / np.maximum(-acc, 1e-9), 0.5 * (v + v_new) * dt)

@@ -20,7 +20,7 @@ interaction:
   tie_seconds: 0.25        # closer still: the agent coming from the right goes first
   yield_margin: 1.0        # a yielding agent's virtual leader stands this far before the zone
   clear_buffer: 1.0        # the zone stays blocked this long after the other agent left it
-  path_step: 1.0           # spacing of the points of the other agents' predicted paths
+  path_step: 2.0           # spacing of the points of the other agents' predicted paths
   min_arrival_speed: 2.0   # arrival times of slow agents use at least this speed
   turn_angle: 0.35         # a heading change above this before the conflict is a turn
   max_leader_decel: 4.0    # a leader's current deceleration is extrapolated up to this
