@@ -8,7 +8,7 @@ from mps_opt.proposals.idm import IDMProposal, default_options
 from mps_opt.proposals.lane_graph import LaneGraphProposal
 from mps_opt.scene import initial_history
 
-from .scenes import PED, VEH, Lane, make_scenario, straight
+from .scenes import PED, VEH, Lane, StopSign, make_scenario, straight
 
 LEN = 4.5  # box length of every agent of make_scenario (m)
 
@@ -65,12 +65,15 @@ def test_follower_converges_to_the_time_gap_behind_a_slower_leader():
 
 
 def test_parked_off_lane_car_stays_parked():
-    # A car at rest 3 m beside the lane centre, and a car at rest on the lane.
+    # A car at rest 3 m beside the lane centre, a car at rest on the lane, a car at rest
+    # 30 m from any lane (no lane match).
     sc = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=25)],
-                       [(10.0, 3.0, 0.0, 0.0, VEH), (30.0, 0.0, 0.0, 0.0, VEH)])
-    h = initial_history(sc, np.arange(2), 2)
+                       [(10.0, 3.0, 0.0, 0.0, VEH), (30.0, 0.0, 0.0, 0.0, VEH),
+                        (50.0, 30.0, 1.0, 0.3, VEH)])
+    h = initial_history(sc, np.arange(3), 2)
     ps = IDMProposal().propose(h, 80, 60, np.random.default_rng(0))
     np.testing.assert_array_equal(ps.anchors[:, :, 0], np.broadcast_to([10.0, 3.0], ps.anchors[:, :, 0].shape))
+    np.testing.assert_array_equal(ps.anchors[:, :, 2], np.broadcast_to(h.xy[0, 2, -1], ps.anchors[:, :, 2].shape))
     # The one on the lane mostly stays and sometimes starts (start_prior 0.2).
     moved = np.linalg.norm(ps.anchors[:, :, 1, -1] - [30.0, 0.0], axis=-1) > 0.5
     assert 0.0 < moved.mean() <= 0.45
@@ -115,6 +118,21 @@ def test_red_light_is_a_stopped_leader_at_the_stop_point():
     assert np.abs(front[:, -1] - front[:, -2]).max() / 0.1 < 1.0
     ped = ps.anchors[0, :, 1, -1]
     assert ped[:, 0].std() > 0.5               # pedestrians: perturbed constant velocity
+
+
+def test_stops_at_stop_sign_and_may_start_from_rest():
+    lanes = [Lane(id=1, points=straight(-50, 200), speed_limit_mph=25)]
+    sign = StopSign(id=9, position=np.array([40.0, 0.0, 0.0]), lanes=(1,))
+    # The second car waits at rest at a sign of its own on a parallel lane.
+    lanes.append(Lane(id=2, points=straight(-50, 200, y=30.0), speed_limit_mph=25))
+    sign2 = StopSign(id=10, position=np.array([40.0, 30.0, 0.0]), lanes=(2,))
+    sc = make_scenario(lanes, [(0.0, 0.0, 0.0, 10.0, VEH), (37.0, 30.0, 0.0, 0.0, VEH)],
+                       stop_signs=[sign, sign2])
+    ps = IDMProposal(cv_weight=1e-6).propose(initial_history(sc, np.arange(2), 1), 80, 60,
+                                             np.random.default_rng(0))
+    assert (ps.anchors[0, :, 0, :, 0] + LEN / 2).max() <= 40.0
+    moved = np.linalg.norm(ps.anchors[0, :, 1, -1] - [37.0, 30.0], axis=-1) > 0.5
+    assert 0.0 < moved.mean() <= 0.45 and ps.anchors[0, moved, 1, -1, 0].min() > 45.0
 
 
 def test_deterministic_per_seed_with_valid_shapes_on_the_real_scenario(real_scenario):
