@@ -13,7 +13,7 @@ rollouts cost one):
    ``interaction.path_step`` m, each with its arrival time.
 4. Virtual leaders per route of agent i, from the points of every other agent m's path
    that lie on the route ahead of i (lateral offset from the lane centre within the two
-   half widths + ``lateral_margin``, or the two half widths for pedestrians), oncoming
+   half widths + ``lateral_margin``, + ``pedestrian_margin`` for pedestrians), oncoming
    points (angle to the route above ``opposite_heading``) left out. Grouped per (route, m)
    and classified by m's earliest point there:
 
@@ -23,14 +23,16 @@ rollouts cost one):
      bumper is the leader position.
    - *merging* (heading along the route, reaching it later) or *crossing* (any other
      angle): m reaches the zone at t_m (its first point on the route), i at
-     t_i = distance to the zone / max(v_i, ``min_arrival_speed``). i yields when m arrives
-     clearly first (t_m < t_i - ``time_margin``), or on a tie when m has right of way: m
-     is in the zone already, or i turns left (heading change above ``turn_angle`` before
-     the zone) and m does not, or else m arrives first (within ``tie_seconds``: the one
-     coming from the right goes first). An agent already in the zone never yields. A yielding agent gets a virtual stopped leader ``yield_margin`` before the
-     zone: for a crossing until m has left it (its last point there) +
-     ``clear_buffer``, for ever if m is at rest; for a merge until m merges, then moving
-     on at m's speed.
+     t_i = distance to the zone / max(v_i, ``min_arrival_speed``). i yields when m
+     arrives clearly first (t_m < t_i - ``time_margin``), or on a tie when m has right
+     of way: m is in the zone already or a pedestrian, or i turns left (heading change
+     above ``turn_angle`` before the zone) and m does not, or else m arrives first
+     (within ``tie_seconds``: the one coming from the right goes first). An agent
+     already in the zone never yields. A yielding agent gets a virtual stopped leader
+     ``yield_margin`` before the zone: for a crossing until m has left it (its last
+     point there, times ``pedestrian_clear_factor`` for pedestrians) +
+     ``clear_buffer``, for ever if m is at rest; for a merge until m merges, then
+     moving on at m's speed.
    - a binding stop ahead (a red light, or a stop sign while moving, needing at most
      ``stop_decel`` of braking; a yellow light needing at most ``caution_decel``) is a
      stopped leader at the stop point, so that the box front halts at the line as in
@@ -50,7 +52,9 @@ rollouts cost one):
    ``current_share`` of the sets of a moving agent, of its current speed; T, a_max, b
    drawn likewise, s0, delta fixed.
 6. Anchors: the route centreline at the integrated arc length plus the agent's initial
-   offset from the centreline, blended out over ``blend_seconds`` (as lane_graph).
+   offset from the centreline, blended out over the distance the agent covers in
+   ``blend_seconds`` at its current speed (at least ``blend_min_distance``), so that an
+   agent starting from rest does not slide sideways.
 7. Probabilities: lane weight as lane_graph (split evenly over the lane's routes), split
    evenly over the parameter sets; an agent at rest on a lane stays with probability
    1 - ``start_prior`` and starts (the IDM modes) with ``start_prior``; plus one
@@ -124,6 +128,8 @@ class AgentParams(_Strict):
 
 class InteractionParams(_Strict):
     lateral_margin: float = Field(ge=0)
+    pedestrian_margin: float = Field(ge=0)
+    pedestrian_clear_factor: float = Field(ge=1)
     same_heading: float = Field(gt=0, le=np.pi)
     opposite_heading: float = Field(gt=0, le=np.pi)
     time_margin: float = Field(ge=0)
@@ -144,6 +150,7 @@ class IDMOptions(_Strict):
     cv_weight: float = Field(gt=0, lt=1)
     start_prior: float = Field(gt=0, lt=1)
     blend_seconds: float = Field(ge=0)
+    blend_min_distance: float = Field(gt=0)
     stopped_speed: float = Field(ge=0)
     parked_lateral: float = Field(ge=0)
     default_speed_limit: float = Field(gt=0)
@@ -323,8 +330,11 @@ class IDMProposal:
         center = _interp_routes(idx, route_m, s_query) if E else np.zeros((0, F, 2))
         c0 = _interp_routes(idx, r_route[e_row], r_s0[e_row][:, None])[:, 0] if E else np.zeros((0, 2))
         offset = np.repeat(pos[e_owner] - c0, P, axis=0)
-        w = 1.0 - _smoothstep(t / max(o_.blend_seconds, 1e-6))
-        m_anchor = center + offset[:, None, :] * w[None, :, None]
+        # The offset fades with the distance travelled, not with time: an agent starting
+        # from rest beside the lane centre must not slide sideways (into a parked car).
+        blend = np.maximum(v_i * o_.blend_seconds, o_.blend_min_distance)
+        w = 1.0 - _smoothstep(s_idm / blend[:, None, None]).reshape(E * P, F)
+        m_anchor = center + offset[:, None, :] * w[:, :, None]
         m_owner = np.repeat(e_owner, P)
         start = np.where(moving[e_owner], 0.0, np.log(o_.start_prior))
         m_logp = np.repeat(r_lw[e_row] + start - np.log(P), P) + np.log1p(-o_.cv_weight)
@@ -448,7 +458,8 @@ class IDMProposal:
         pi = e_owner[pe]
         s_c = x_start[px] + s_lane[pq]
         ahead = s_c - r_s0[e_row[pe]] - 0.5 * length[pi]
-        tol = 0.5 * (width[pi] + width[pm]) + np.where(typ[pm] == _PED, 0.0, it.lateral_margin)
+        tol = 0.5 * (width[pi] + width[pm]) + np.where(typ[pm] == _PED, it.pedestrian_margin,
+                                                       it.lateral_margin)
         reach = tk[-1] * np.maximum(speed[pi] + 3.0, 1.2 * np.where(r_limit[e_row[pe]] > 0, r_limit[e_row[pe]], self.options.default_speed_limit)) + 10.0
         # Points up to 30 m behind i are kept to recognize agents following i on its route.
         keep = (pm != pi) & (lat[pq] <= tol) & (ahead > -(length[pi] + 30.0)) & (ahead < reach)
@@ -470,6 +481,9 @@ class IDMProposal:
             ahead_min = np.minimum.reduceat(np.where(zone, ahead, np.inf), head)
             t_in = np.minimum.reduceat(np.where(zone, ptime, np.inf), head)
             t_out = np.where(moving[gm], np.maximum.reduceat(np.where(zone, ptime, -np.inf), head), np.inf)
+            # Pedestrians' own samples walk slower or faster than predicted: they keep
+            # the zone longer.
+            t_out = np.where(typ[gm] == _PED, t_out * it.pedestrian_clear_factor, t_out)
             same = cos[gq] >= np.cos(it.same_heading)
             front0 = r_s0[e_row[ge]] + 0.5 * length[gi]
             # On i's route heading along it: ahead of i's front now (a leader), or behind /
@@ -485,7 +499,8 @@ class IDMProposal:
             m_right = np.cos(hdg[gi]) * rel[:, 1] - np.sin(hdg[gi]) * rel[:, 0] < 0
             with np.errstate(invalid="ignore"):
                 first_in = (t_in < t_i - it.tie_seconds) | ((np.abs(t_in - t_i) <= it.tie_seconds) & m_right)
-            m_prio = (t_in == 0) | (i_left & ~m_left) | ((i_left == m_left) & first_in)
+            ped = typ[gm] == _PED
+            m_prio = (t_in == 0) | ped | (i_left & ~m_left) | ((i_left == m_left) & first_in)
             with np.errstate(invalid="ignore"):   # inf - inf where no zone point: no yield
                 yields = ~follows & np.isfinite(ahead_min) & (ahead_min > 0) & (
                     (t_in < t_i - it.time_margin) | ((np.abs(t_in - t_i) <= it.time_margin) & m_prio))

@@ -7,13 +7,16 @@
 param_sets: 8            # IDM parameter draws per route (modes per route)
 cv_weight: 0.03          # weight of one constant-velocity mode per lane-matched agent
 start_prior: 0.2         # probability that an agent at rest on a lane starts moving
-blend_seconds: 1.5       # the initial offset from the lane centre fades out over this
+blend_seconds: 1.5       # the initial offset from the lane centre fades out over the
+blend_min_distance: 6.0  # distance covered in blend_seconds at the current speed, >= this
 stopped_speed: 0.5       # slower than this an agent counts as at rest
 parked_lateral: 2.0      # at rest and farther than this from every lane centre: parked
 default_speed_limit: 11.0  # desired-speed reference on lanes without a speed limit
 
 interaction:
   lateral_margin: 0.5      # added to the two half widths when testing path overlap
+  pedestrian_margin: 1.0   # the same for pedestrians (their samples wander)
+  pedestrian_clear_factor: 1.5  # pedestrians keep a crossing zone this much longer
   same_heading: 0.6        # a path point within this angle of the route is following it
   opposite_heading: 2.6    # beyond this angle it is oncoming and ignored
   time_margin: 1.0         # arrival times closer than this are a tie (right of way decides)

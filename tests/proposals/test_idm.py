@@ -120,6 +120,22 @@ def test_red_light_is_a_stopped_leader_at_the_stop_point():
     assert ped[:, 0].std() > 0.5               # pedestrians: perturbed constant velocity
 
 
+def test_starting_from_rest_beside_the_lane_does_not_slide_sideways():
+    # At rest 1.5 m beside the lane centre (not parked): the starting modes leave the
+    # offset while they move forward, never sideways faster than forward.
+    sc = make_scenario([Lane(id=1, points=straight(-50, 300), speed_limit_mph=25)],
+                       [(0.0, 1.5, 0.0, 0.0, VEH)])
+    ps = IDMProposal(cv_weight=1e-6).propose(initial_history(sc, np.arange(1), 1), 80, 60,
+                                             np.random.default_rng(0))
+    a = ps.anchors[0, :, 0]                                          # [J, F, 2]
+    moved = np.abs(a[:, -1, 0]) > 1.0
+    assert moved.any()
+    lateral = 1.5 - a[moved, :, 1]
+    forward = a[moved, :, 0]
+    assert np.all(lateral <= 0.5 * np.maximum(forward, 0.0) + 1e-6)
+    assert np.abs(a[moved, -1, 1]).max() < 0.05                     # on the centreline at the end
+
+
 def test_stops_at_stop_sign_and_may_start_from_rest():
     lanes = [Lane(id=1, points=straight(-50, 200), speed_limit_mph=25)]
     sign = StopSign(id=9, position=np.array([40.0, 0.0, 0.0]), lanes=(1,))
