@@ -182,6 +182,13 @@ def _ragged(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return group, within
 
 
+def _direction(vel: np.ndarray, speed: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """[O, 2] unit direction of motion: the velocity's when faster than 0.2 m/s (as
+    :func:`~mps_opt.proposals.constant_velocity.current_direction`), else the heading's."""
+    return np.where((speed > 0.2)[:, None], vel / np.maximum(speed, 1e-9)[:, None],
+                    np.stack([np.cos(heading), np.sin(heading)], -1))
+
+
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
@@ -344,8 +351,7 @@ class IDMProposal:
         lane_owner = np.unique(e_owner)
         rest = lane_owner[~moving[lane_owner]]
         parked = laneish[parked_u[own_u]]
-        direction = np.where((speed > 0.2)[:, None], vel / np.maximum(speed, 1e-9)[:, None],
-                             np.stack([np.cos(hdg), np.sin(hdg)], -1))
+        direction = _direction(vel, speed, hdg)
         cv = constant_velocity_anchors(pos[lane_owner], speed[lane_owner], direction[lane_owner], F, dt)
         stay_owner = np.concatenate([rest, parked])
         stay = np.broadcast_to(pos[stay_owner][:, None], (len(stay_owner), F, 2))
@@ -372,8 +378,7 @@ class IDMProposal:
         owner, k = _ragged(n_pts.astype(np.int64))
         d = k * step
         p_time = d / np.maximum(speed[owner], 1e-9)
-        direction = np.where((speed > 0.2)[:, None], vel / np.maximum(speed, 1e-9)[:, None],
-                             np.stack([np.cos(hdg), np.sin(hdg)], -1))
+        direction = _direction(vel, speed, hdg)
         xy = pos[owner] + direction[owner] * d[:, None]
         dirs = direction[owner].copy()
         on = (best_row[owner] >= 0) & moving[owner]
@@ -456,14 +461,13 @@ class IDMProposal:
         px = lo[pq] + pw
         pe, pm = x_e[px], q_owner[pq]                            # pair: row, other owner
         pi = e_owner[pe]
-        s_c = x_start[px] + s_lane[pq]
-        ahead = s_c - r_s0[e_row[pe]] - 0.5 * length[pi]
+        ahead = x_start[px] + s_lane[pq] - r_s0[e_row[pe]] - 0.5 * length[pi]   # to i's front
         tol = 0.5 * (width[pi] + width[pm]) + np.where(typ[pm] == _PED, it.pedestrian_margin,
                                                        it.lateral_margin)
         reach = tk[-1] * np.maximum(speed[pi] + 3.0, 1.2 * np.where(r_limit[e_row[pe]] > 0, r_limit[e_row[pe]], self.options.default_speed_limit)) + 10.0
         # Points up to 30 m behind i are kept to recognize agents following i on its route.
         keep = (pm != pi) & (lat[pq] <= tol) & (ahead > -(length[pi] + 30.0)) & (ahead < reach)
-        pe, pm, pq, s_c, ahead = pe[keep], pm[keep], pq[keep], s_c[keep], ahead[keep]
+        pe, pm, pq, ahead = pe[keep], pm[keep], pq[keep], ahead[keep]
         ptime = p_time[qp[pq]]
 
         # Group per (row, other owner): the earliest point decides the kind; the zone is
