@@ -12,10 +12,11 @@ rollouts cost one):
    at their current velocity; agents at rest are a single point. Paths are points every
    ``interaction.path_step`` m, each with its arrival time.
 4. Virtual leaders per route of agent i, from the points of every other agent m's path
-   that lie on the route ahead of i (lateral offset from the lane centre within the two
-   half widths + ``lateral_margin``, + ``pedestrian_margin`` for pedestrians), oncoming
-   points (angle to the route above ``opposite_heading``) left out. Grouped per (route, m)
-   and classified by m's earliest point there:
+   that lie on the route ahead of i (on its lanes, or past its end where the route goes
+   on straight; lateral offset from the centreline within the two half widths +
+   ``lateral_margin``, + ``pedestrian_margin`` for pedestrians), oncoming points (angle
+   to the route above ``opposite_heading``) left out. Grouped per (route, m) and
+   classified by m's earliest point there:
 
    - *leader*: m is on the route now, heading along it (angle below ``same_heading``) and
      ahead of i's front. It is predicted at its current speed along the route, braking at
@@ -75,6 +76,7 @@ from typing import Annotated, Any
 import numpy as np
 import yaml
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
+from scipy.spatial import cKDTree
 
 from mps_opt.data.types import ObjectType
 from mps_opt.errors import ConfigError
@@ -88,6 +90,7 @@ from mps_opt.scene import SceneHistory
 _VEH, _PED, _CYC = int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST)
 _MAX_PATH_POINTS = 160     # per agent: caps the predicted path at 160 x path_step
 _LEADER_QUERY_K = 32       # lane points per path point (nearest first)
+_SCENE_SHIFT = 1e6         # m: x offset that keeps the scenes apart in one KD-tree
 
 
 # ------------------------------------------------------------------ options
@@ -283,6 +286,18 @@ class IDMProposal:
         r_u = m_u[r_match]
         r_lw = m_lw[r_match] - np.log(np.bincount(r_match, minlength=len(m_u))[r_match])
         r_s0 = m_s0[r_match]
+        # lane_graph clips a look-ahead match at the start of the lane it turns into; here
+        # the agent keeps its true place, behind the start (a negative arc length), so that
+        # gaps and speeds along the route are those it really has.
+        if len(r_route):
+            c0 = _route_points(idx, r_route, r_s0[:, None])[:, 0]
+            tan0 = _route_points(idx, r_route, r_s0[:, None] + 0.5)[:, 0] - c0
+            tan0 /= np.maximum(np.linalg.norm(tan0, axis=1, keepdims=True), 1e-9)
+            behind = np.minimum(((pos[uo][r_u] - c0) * tan0).sum(1), 0.0)
+            r_arc0 = r_s0 + np.where(r_s0 <= 0.0, behind, 0.0)
+        else:
+            r_arc0 = r_s0
+        d_stop = d_stop + (r_s0 - r_arc0)                      # from the true centre
         r_limit = idx.lane_speed_limit[m_lane[r_match]]
         u_start = np.searchsorted(r_u, np.arange(U))
         u_count = np.bincount(r_u, minlength=U)
@@ -299,11 +314,11 @@ class IDMProposal:
         has_route = u_count[own_u] > 0
         best_row[laneish[has_route]] = u_start[own_u][has_route]
         p_owner, p_time, p_xy, p_dir = self._paths(idx, pos, vel, hdg, speed, moving, best_row,
-                                                    r_route, r_s0, F * dt)
+                                                    r_route, r_arc0, F * dt)
 
         # 4. Virtual leaders of every row, then the nearest per step.
         tk = dt * np.arange(F)                                 # times of the IDM updates
-        lead_b, lead_v = self._leaders(idx, G, N, e_owner, e_row, r_route, r_s0, r_limit,
+        lead_b, lead_v = self._leaders(idx, G, N, e_owner, e_row, r_route, r_arc0, r_limit,
                                        d_stop, stop_kind, pos, hdg, speed, accel, typ, length,
                                        width, moving, p_owner, p_time, p_xy, p_dir, tk)
 
@@ -327,15 +342,15 @@ class IDMProposal:
                       draw("v0_limit_factor", draws[1]) * limit[:, None])
         v0 = np.maximum(v0, 0.5)
         T, a_max, b = draw("T", draws[2]), draw("a_max", draws[3]), np.maximum(draw("b", draws[4]), 0.1)
-        front0 = r_s0[e_row] + 0.5 * length[e_owner]
+        front0 = r_arc0[e_row] + 0.5 * length[e_owner]
         s_idm = _integrate_idm(v_i, v0, T, a_max, b, prm["s0"], prm["delta"], prm["b_max"],
                                lead_b - front0[:, None], lead_v, dt)     # [E, P, F]
 
         # 6. Anchors along the routes.
         route_m = np.repeat(r_route[e_row], P)
-        s_query = (r_s0[e_row][:, None, None] + s_idm).reshape(E * P, F)
-        center = _interp_routes(idx, route_m, s_query) if E else np.zeros((0, F, 2))
-        c0 = _interp_routes(idx, r_route[e_row], r_s0[e_row][:, None])[:, 0] if E else np.zeros((0, 2))
+        s_query = (r_arc0[e_row][:, None, None] + s_idm).reshape(E * P, F)
+        center = _route_points(idx, route_m, s_query) if E else np.zeros((0, F, 2))
+        c0 = _route_points(idx, r_route[e_row], r_arc0[e_row][:, None])[:, 0] if E else np.zeros((0, 2))
         offset = np.repeat(pos[e_owner] - c0, P, axis=0)
         # The offset fades with the distance travelled, not with time: an agent starting
         # from rest beside the lane centre must not slide sideways (into a parked car).
@@ -385,45 +400,27 @@ class IDMProposal:
         if on.any():
             row = best_row[owner[on]]
             s = (r_s0[row] + d[on])[:, None]
-            a = _interp_routes(idx, r_route[row], s)[:, 0]
-            b = _interp_routes(idx, r_route[row], s + 0.5)[:, 0]
+            a = _route_points(idx, r_route[row], s)[:, 0]
+            b = _route_points(idx, r_route[row], s + 0.5)[:, 0]
             tan = b - a
             xy[on] = a
             dirs[on] = tan / np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-9)
         return owner, p_time, xy, dirs
 
-    # ------------------------------------------------------- virtual leaders
-    def _leaders(self, idx, G, N, e_owner, e_row, r_route, r_s0, r_limit, d_stop, stop_kind,
-                 pos, hdg, speed, accel, typ, length, width, moving, p_owner, p_time, p_xy,
-                 p_dir, tk):
-        """Nearest virtual leader per row and IDM step: (rear bumper arc length [E, F]
-        (m, inf: none), speed [E, F] (m/s))."""
+    def _pairs(self, idx, G, N, e_owner, e_row, r_route, r_s0, length, width, p_owner, p_xy,
+               p_dir, reach):
+        """Path points near the rows' routes, oncoming ones left out: (path point [Q],
+        row [Q], distance ahead of i's front along the route [Q] (m), lateral offset from
+        the route [Q] (m), cos of the angle path / route [Q], route direction [Q] (rad)).
+
+        On the route's lanes: path points near lane points (nearest lane point per lane),
+        joined with the rows whose route holds that lane in the same scene. Past the
+        route's end (routes are extended straight, as lane_graph's anchors): path points
+        near that ray."""
         it = self.options.interaction
-        E, F = len(e_owner), len(tk)
-        L = len(idx.lane_ids)
-        ent_e, ent_b, ent_v = [], [], []
-
-        # Stop lines: a stopped leader at the stop point, shifted by s0 so that the box
-        # front comes to rest at the line (IDM keeps s0 to a leader at rest).
-        e_typ = typ[e_owner]
-        sec = lambda k: np.where(e_typ == _CYC, getattr(self.options.cyclist, k),  # noqa: E731
-                                 getattr(self.options.vehicle, k))
-        v_i = speed[e_owner]
-        ds = d_stop[e_row]
-        kind = stop_kind[e_row]
-        need = v_i ** 2 / np.maximum(2 * np.maximum(ds, 0.0), 0.2)
-        binding = np.isfinite(ds) & (((kind == 1) & (need <= sec("stop_decel")))
-                                     | ((kind == 3) & moving[e_owner] & (need <= sec("stop_decel")))
-                                     | ((kind == 2) & (need <= sec("caution_decel"))))
-        sb = np.flatnonzero(binding)
-        ent_e.append(sb)
-        stop_b = r_s0[e_row[sb]] + ds[sb] + 0.5 * length[e_owner[sb]] + sec("s0")[sb]
-        ent_b.append(np.broadcast_to(stop_b[:, None], (len(sb), F)))
-        ent_v.append(np.zeros((len(sb), F)))
-
-        # Path points near lane points: (point, lane) pairs, nearest lane point each.
+        E, L = len(e_owner), len(idx.lane_ids)
+        r_max = float(width.max(initial=0.0)) + max(it.lateral_margin, it.pedestrian_margin)
         ok_len = len(idx.pt_xy)
-        r_max = 0.5 * float(width.max(initial=0.0)) * 2 + it.lateral_margin
         kq = min(_LEADER_QUERY_K, ok_len)
         dist, pt = idx.lane_tree.query(p_xy, k=kq, distance_upper_bound=r_max)
         dist, pt = dist.reshape(len(p_xy), kq), pt.reshape(len(p_xy), kq)
@@ -443,43 +440,108 @@ class IDMProposal:
         # Join with the rows' route lanes on (scene, lane).
         used, ru = np.unique(r_route[e_row], return_inverse=True)
         ru = ru.reshape(-1)
-        rl_count = np.array([len(idx.routes[r].lanes) for r in used], dtype=np.int64)
-        rl_lane = np.concatenate([np.asarray(idx.routes[r].lanes, dtype=np.int64) for r in used]) \
-            if len(used) else np.zeros(0, dtype=np.int64)
-        rl_start = np.concatenate([idx.routes[r].lane_start_s for r in used]) if len(used) else np.zeros(0)
+        routes = [idx.routes[r] for r in used]
+        rl_count = np.array([len(r.lanes) for r in routes], dtype=np.int64)
+        rl_lane = np.concatenate([np.asarray(r.lanes, dtype=np.int64) for r in routes]) \
+            if routes else np.zeros(0, dtype=np.int64)
+        rl_start = np.concatenate([r.lane_start_s for r in routes]) if routes else np.zeros(0)
         rl_off = np.cumsum(rl_count) - rl_count
         x_e, x_w = _ragged(rl_count[ru])
         x_i = rl_off[ru][x_e] + x_w
         x_key = (e_owner[x_e] // N) * L + rl_lane[x_i]
         order = np.argsort(x_key, kind="stable")
         x_key, x_e, x_start = x_key[order], x_e[order], rl_start[x_i][order]
-        q_owner = p_owner[qp]
-        q_key = (q_owner // N) * L + lane
+        q_key = (p_owner[qp] // N) * L + lane
         lo = np.searchsorted(x_key, q_key, "left")
         hi = np.searchsorted(x_key, q_key, "right")
         pq, pw = _ragged(hi - lo)
         px = lo[pq] + pw
-        pe, pm = x_e[px], q_owner[pq]                            # pair: row, other owner
-        pi = e_owner[pe]
-        ahead = x_start[px] + s_lane[pq] - r_s0[e_row[pe]] - 0.5 * length[pi]   # to i's front
+        pe = x_e[px]
+        front = r_s0[e_row] + 0.5 * length[e_owner]                  # [E] arc of i's front
+        out = [(qp[pq], pe, x_start[px] + s_lane[pq] - front[pe], lat[pq], cos[pq],
+                np.arctan2(tan[pq, 1], tan[pq, 0]))]
+
+        # Past the route's end: ray points every path_step, matched to path points by
+        # distance (scenes kept apart by a large x offset).
+        if E and routes:
+            step = it.path_step
+            r_len = np.array([r.length for r in routes])[ru]
+            r_end = np.stack([r.points[-1] for r in routes])[ru]
+            r_tan = np.stack([r.end_tangent for r in routes])[ru]
+            beyond = r_s0[e_row] + reach - r_len
+            ext = np.flatnonzero(beyond > 0)
+            n_ray = np.minimum(np.ceil(beyond[ext] / step), _MAX_PATH_POINTS) + 1
+            ray_g, ray_k = _ragged(n_ray.astype(np.int64))
+            ray_e = ext[ray_g]
+            if len(ray_e):
+                shift = lambda owner: np.stack([(owner // N) * _SCENE_SHIFT, np.zeros(len(owner))], -1)  # noqa: E731
+                ray_xy = r_end[ray_e] + r_tan[ray_e] * (ray_k * step)[:, None] + shift(e_owner[ray_e])
+                near = cKDTree(ray_xy).sparse_distance_matrix(
+                    cKDTree(p_xy + shift(p_owner)), r_max + 0.5 * step, output_type="ndarray")
+                re, rp = ray_e[near["i"]], near["j"].astype(np.int64)
+                _, first = np.unique(re * len(p_xy) + rp, return_index=True)
+                re, rp = re[first], rp[first]
+                rel = p_xy[rp] - r_end[re]
+                along = (rel * r_tan[re]).sum(1)
+                lat_r = np.abs(r_tan[re, 0] * rel[:, 1] - r_tan[re, 1] * rel[:, 0])
+                cos_r = (p_dir[rp] * r_tan[re]).sum(1)
+                keep = (along >= 0) & (cos_r > np.cos(it.opposite_heading))
+                re, rp, along, lat_r, cos_r = re[keep], rp[keep], along[keep], lat_r[keep], cos_r[keep]
+                out.append((rp, re, r_len[re] + along - front[re], lat_r, cos_r,
+                            np.arctan2(r_tan[re, 1], r_tan[re, 0])))
+        return tuple(np.concatenate(col) for col in zip(*out))
+
+    # ------------------------------------------------------- virtual leaders
+    def _leaders(self, idx, G, N, e_owner, e_row, r_route, r_s0, r_limit, d_stop, stop_kind,
+                 pos, hdg, speed, accel, typ, length, width, moving, p_owner, p_time, p_xy,
+                 p_dir, tk):
+        """Nearest virtual leader per row and IDM step: (rear bumper arc length [E, F]
+        (m, inf: none), speed [E, F] (m/s))."""
+        it = self.options.interaction
+        E, F = len(e_owner), len(tk)
+        ent_e, ent_b, ent_v = [], [], []
+        # How far ahead a row looks (m from i's centre): past what it can cover.
+        limit = np.where(r_limit[e_row] > 0, r_limit[e_row], self.options.default_speed_limit)
+        reach = tk[-1] * np.maximum(speed[e_owner] + 3.0, 1.2 * limit) + 10.0
+
+        # Stop lines: a stopped leader at the stop point, shifted by s0 so that the box
+        # front comes to rest at the line (IDM keeps s0 to a leader at rest).
+        e_typ = typ[e_owner]
+        sec = lambda k: np.where(e_typ == _CYC, getattr(self.options.cyclist, k),  # noqa: E731
+                                 getattr(self.options.vehicle, k))
+        v_i = speed[e_owner]
+        ds = d_stop[e_row]
+        kind = stop_kind[e_row]
+        need = v_i ** 2 / np.maximum(2 * np.maximum(ds, 0.0), 0.2)
+        binding = np.isfinite(ds) & (((kind == 1) & (need <= sec("stop_decel")))
+                                     | ((kind == 3) & moving[e_owner] & (need <= sec("stop_decel")))
+                                     | ((kind == 2) & (need <= sec("caution_decel"))))
+        sb = np.flatnonzero(binding)
+        ent_e.append(sb)
+        stop_b = r_s0[e_row[sb]] + ds[sb] + 0.5 * length[e_owner[sb]] + sec("s0")[sb]
+        ent_b.append(np.broadcast_to(stop_b[:, None], (len(sb), F)))
+        ent_v.append(np.zeros((len(sb), F)))
+
+        pp, pe, ahead, lat, cos, rdir = self._pairs(idx, G, N, e_owner, e_row, r_route, r_s0,
+                                                    length, width, p_owner, p_xy, p_dir, reach)
+        pm, pi = p_owner[pp], e_owner[pe]
         tol = 0.5 * (width[pi] + width[pm]) + np.where(typ[pm] == _PED, it.pedestrian_margin,
                                                        it.lateral_margin)
-        reach = tk[-1] * np.maximum(speed[pi] + 3.0, 1.2 * np.where(r_limit[e_row[pe]] > 0, r_limit[e_row[pe]], self.options.default_speed_limit)) + 10.0
         # Points up to 30 m behind i are kept to recognize agents following i on its route.
-        keep = (pm != pi) & (lat[pq] <= tol) & (ahead > -(length[pi] + 30.0)) & (ahead < reach)
-        pe, pm, pq, ahead = pe[keep], pm[keep], pq[keep], ahead[keep]
-        ptime = p_time[qp[pq]]
+        keep = (pm != pi) & (lat <= tol) & (ahead > -(length[pi] + 30.0)) & (ahead < reach[pe])
+        pp, pe, pm, ahead, cos, rdir = pp[keep], pe[keep], pm[keep], ahead[keep], cos[keep], rdir[keep]
+        ptime = p_time[pp]
 
         # Group per (row, other owner): the earliest point decides the kind; the zone is
-        # made of the points not behind i's rear. Pairs come in path-point order, which is
-        # time order per owner, so a stable sort by group keeps each group in time order.
+        # made of the points not behind i's rear.
         gkey = pe.astype(np.int64) * (G * N) + pm
-        order = np.argsort(gkey, kind="stable")
-        gkey, pe, pm, pq, ahead, ptime = (a[order] for a in (gkey, pe, pm, pq, ahead, ptime))
+        order = np.lexsort((ptime, gkey))
+        gkey, pp, pe, pm, ahead, cos, rdir, ptime = (
+            a[order] for a in (gkey, pp, pe, pm, ahead, cos, rdir, ptime))
         head = np.flatnonzero(np.concatenate([[True], np.diff(gkey) != 0])) if len(gkey) else np.zeros(0, np.int64)
         if len(head):
-            ge, gm, gq = pe[head], pm[head], pq[head]
-            t_first, ahead_first = ptime[head], ahead[head]
+            ge, gm, gp = pe[head], pm[head], pp[head]
+            t_first, ahead_first, g_cos = ptime[head], ahead[head], cos[head]
             gi = e_owner[ge]
             zone = ahead >= -length[e_owner[pe]]
             ahead_min = np.minimum.reduceat(np.where(zone, ahead, np.inf), head)
@@ -488,16 +550,15 @@ class IDMProposal:
             # Pedestrians' own samples walk slower or faster than predicted: they keep
             # the zone longer.
             t_out = np.where(typ[gm] == _PED, t_out * it.pedestrian_clear_factor, t_out)
-            same = cos[gq] >= np.cos(it.same_heading)
+            same = g_cos >= np.cos(it.same_heading)
             front0 = r_s0[e_row[ge]] + 0.5 * length[gi]
             # On i's route heading along it: ahead of i's front now (a leader), or behind /
             # beside i (following it: ignored), or joining it later ahead of i (merging).
             leader = same & (t_first == 0) & (ahead_first > 0)
             follows = same & ((ahead_first <= 0) | (t_first == 0))
             t_i = ahead_min / np.maximum(speed[gi], it.min_arrival_speed)
-            route_dir = np.arctan2(tan[gq, 1], tan[gq, 0])
-            i_left = _wrap(route_dir - hdg[gi]) > it.turn_angle
-            m_left = _wrap(np.arctan2(p_dir[qp[gq], 1], p_dir[qp[gq], 0]) - hdg[gm]) > it.turn_angle
+            i_left = _wrap(rdir[head] - hdg[gi]) > it.turn_angle
+            m_left = _wrap(np.arctan2(p_dir[gp, 1], p_dir[gp, 0]) - hdg[gm]) > it.turn_angle
             # Equal arrivals (within tie_seconds): the agent coming from the right goes first.
             rel = pos[gm] - pos[gi]
             m_right = np.cos(hdg[gi]) * rel[:, 1] - np.sin(hdg[gi]) * rel[:, 0] < 0
@@ -511,7 +572,7 @@ class IDMProposal:
 
             # Leaders: rear bumper at constant speed along the route, braking extrapolated.
             a = np.flatnonzero(leader)
-            v_l = speed[gm[a]] * np.clip(cos[gq[a]], 0.0, 1.0)
+            v_l = speed[gm[a]] * np.clip(g_cos[a], 0.0, 1.0)
             dec = np.clip(-accel[gm[a]], 0.0, it.max_leader_decel)
             t_stop = np.where(dec > 0, v_l / np.maximum(dec, 1e-9), np.inf)
             tt = np.minimum(tk[None, :], t_stop[:, None])
@@ -549,6 +610,19 @@ class IDMProposal:
             lead_b[rows] = b_min
             lead_v[rows] = np.where(np.isfinite(b_min), v_min, 0.0)
         return lead_b, lead_v
+
+
+def _route_points(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points [M, F, 2] at arc lengths s [M, F] (m) along routes [M], as lane_graph's
+    ``_interp_routes``, except that s < 0 lies before the start, straight back along the
+    first tangent."""
+    used, inv = np.unique(route, return_inverse=True)
+    grids = [idx.routes[r].grid for r in used]
+    start = np.stack([g[1] - g[0] for g in grids])
+    start /= np.maximum(np.linalg.norm(start, axis=1, keepdims=True), 1e-9)
+    out = _interp_routes(idx, route, np.maximum(s, 0.0))
+    out += np.minimum(s, 0.0)[..., None] * start[inv.reshape(-1)][:, None, :]
+    return out
 
 
 def _longitudinal_accel(history: SceneHistory, first_k: np.ndarray, steps: int = 5) -> np.ndarray:

@@ -46,6 +46,18 @@ def test_follower_stops_behind_a_braking_leader_with_gap_s0():
     assert free.anchors[0, :, 0, -1, 0].min() > 60.0
 
 
+def test_leader_past_the_end_of_an_unconnected_lane_is_seen():
+    # Two lane pieces end to end without successor links (as in maps converted from JSON):
+    # the route goes on straight past the first piece's end, and so does the leader search.
+    sc = make_scenario([Lane(id=1, points=straight(-50, 50), speed_limit_mph=35),
+                        Lane(id=2, points=straight(50.5, 300), speed_limit_mph=35)],
+                       [(0.0, 0.0, 0.0, 12.0, VEH), (75.0, 0.0, 0.0, 0.0, VEH)])
+    ps = IDMProposal(cv_weight=1e-6).propose(initial_history(sc, np.arange(2), 1), 80, 60,
+                                             np.random.default_rng(0))
+    front = ps.anchors[0, :, 0, :, 0] + LEN / 2
+    assert front.max() <= 75.0 - LEN / 2 - 1.0                      # stops behind its rear
+
+
 def test_follower_converges_to_the_time_gap_behind_a_slower_leader():
     sc = make_scenario([Lane(id=1, points=straight(-50, 600), speed_limit_mph=35)],
                        [(40.0, 0.0, 0.0, 8.0, VEH), (0.0, 0.0, 0.0, 12.0, VEH)])
