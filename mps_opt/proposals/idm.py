@@ -90,7 +90,6 @@ from mps_opt.scene import SceneHistory
 _VEH, _PED, _CYC = int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST)
 _MAX_PATH_POINTS = 160     # per agent: caps the predicted path at 160 x path_step
 _LEADER_QUERY_K = 32       # lane points per path point (nearest first)
-_SCENE_SHIFT = 1e6         # m: x offset that keeps the scenes apart in one KD-tree
 
 
 # ------------------------------------------------------------------ options
@@ -461,34 +460,44 @@ class IDMProposal:
         out = [(qp[pq], pe, x_start[px] + s_lane[pq] - front[pe], lat[pq], cos[pq],
                 np.arctan2(tan[pq, 1], tan[pq, 0]))]
 
-        # Past the route's end: ray points every path_step, matched to path points by
-        # distance (scenes kept apart by a large x offset).
+        # Past the route's end: ray points every path_step per route (as far as its rows
+        # look), matched to path points by distance, joined with the rows on (scene, route).
         if E and routes:
             step = it.path_step
-            r_len = np.array([r.length for r in routes])[ru]
-            r_end = np.stack([r.points[-1] for r in routes])[ru]
-            r_tan = np.stack([r.end_tangent for r in routes])[ru]
-            beyond = r_s0[e_row] + reach - r_len
-            ext = np.flatnonzero(beyond > 0)
-            n_ray = np.minimum(np.ceil(beyond[ext] / step), _MAX_PATH_POINTS) + 1
-            ray_g, ray_k = _ragged(n_ray.astype(np.int64))
-            ray_e = ext[ray_g]
-            if len(ray_e):
-                shift = lambda owner: np.stack([(owner // N) * _SCENE_SHIFT, np.zeros(len(owner))], -1)  # noqa: E731
-                ray_xy = r_end[ray_e] + r_tan[ray_e] * (ray_k * step)[:, None] + shift(e_owner[ray_e])
+            u_len = np.array([r.length for r in routes])
+            u_end = np.stack([r.points[-1] for r in routes])
+            u_tan = np.stack([r.end_tangent for r in routes])
+            beyond = np.zeros(len(routes))
+            np.maximum.at(beyond, ru, r_s0[e_row] + reach - u_len[ru])
+            n_ray = np.where(beyond > 0, np.minimum(np.ceil(beyond / step), _MAX_PATH_POINTS) + 1, 0)
+            ray_u, ray_k = _ragged(n_ray.astype(np.int64))
+            if len(ray_u):
+                ray_xy = u_end[ray_u] + u_tan[ray_u] * (ray_k * step)[:, None]
                 near = cKDTree(ray_xy).sparse_distance_matrix(
-                    cKDTree(p_xy + shift(p_owner)), r_max + 0.5 * step, output_type="ndarray")
-                re, rp = ray_e[near["i"]], near["j"].astype(np.int64)
-                _, first = np.unique(re * len(p_xy) + rp, return_index=True)
-                re, rp = re[first], rp[first]
-                rel = p_xy[rp] - r_end[re]
-                along = (rel * r_tan[re]).sum(1)
-                lat_r = np.abs(r_tan[re, 0] * rel[:, 1] - r_tan[re, 1] * rel[:, 0])
-                cos_r = (p_dir[rp] * r_tan[re]).sum(1)
+                    cKDTree(p_xy), r_max + 0.5 * step, output_type="ndarray")
+                ri, rp = near["i"], near["j"].astype(np.int64)
+                nu = ray_u[ri]
+                rel = p_xy[rp] - u_end[nu]
+                along = (rel * u_tan[nu]).sum(1)
+                # One pair per (route, point): the one of the nearest ray sample.
+                nearest = np.clip(np.round(along / step), 0, n_ray[nu] - 1) == ray_k[ri]
+                nu, rp, rel, along = nu[nearest], rp[nearest], rel[nearest], along[nearest]
+                lat_r = np.abs(u_tan[nu, 0] * rel[:, 1] - u_tan[nu, 1] * rel[:, 0])
+                cos_r = (p_dir[rp] * u_tan[nu]).sum(1)
                 keep = (along >= 0) & (cos_r > np.cos(it.opposite_heading))
-                re, rp, along, lat_r, cos_r = re[keep], rp[keep], along[keep], lat_r[keep], cos_r[keep]
-                out.append((rp, re, r_len[re] + along - front[re], lat_r, cos_r,
-                            np.arctan2(r_tan[re, 1], r_tan[re, 0])))
+                nu, rp, along, lat_r, cos_r = nu[keep], rp[keep], along[keep], lat_r[keep], cos_r[keep]
+                U = len(routes)
+                e_key = (e_owner // N) * U + ru
+                order = np.argsort(e_key, kind="stable")
+                e_key, e_sorted = e_key[order], order
+                q_key = (p_owner[rp] // N) * U + nu
+                lo = np.searchsorted(e_key, q_key, "left")
+                hi = np.searchsorted(e_key, q_key, "right")
+                rq, rw = _ragged(hi - lo)
+                re = e_sorted[lo[rq] + rw]
+                nu_q = nu[rq]
+                out.append((rp[rq], re, u_len[nu_q] + along[rq] - front[re], lat_r[rq], cos_r[rq],
+                            np.arctan2(u_tan[nu_q, 1], u_tan[nu_q, 0])))
         return tuple(np.concatenate(col) for col in zip(*out))
 
     # ------------------------------------------------------- virtual leaders
