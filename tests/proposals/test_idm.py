@@ -218,3 +218,26 @@ def test_options_override_the_yaml_defaults_key_by_key():
     assert m.options.cyclist.T == tuple(default_options()["cyclist"]["T"])
     with pytest.raises(ConfigError, match="lane_graph"):
         build_proposal("idm", lane_graph={"colour": 1})
+
+
+def _closed_loop_gap(proposal: str, scene) -> float:
+    """Smallest box distance (m) between agents 0 and 1 over a short closed loop."""
+    from mps_opt.metrics.interaction import box_corners_2d, rect_signed_distance
+    from mps_opt.sim.config import resolve_run_config
+    from mps_opt.sim.loop import Simulator
+
+    options = {"proposal.options.cv_weight": 1e-6} if proposal == "idm" else {}
+    config = resolve_run_config(formulation="no_refinement", proposal=proposal,
+                                sim={"rollouts": 4, "candidates": 8}, overrides=options)
+    r, _ = Simulator(config).run(scene)
+    half = lambda v: np.full(r.x[:, 0].size, v)  # noqa: E731
+    boxes = [box_corners_2d(r.x[:, a].ravel(), r.y[:, a].ravel(), half(LEN / 2), half(1.0),
+                            r.heading[:, a].ravel()) for a in (0, 1)]
+    return float(rect_signed_distance(*boxes).min())
+
+
+def test_closed_loop_crossing_without_collision():
+    sc = make_scenario(_crossing_lanes(), [(-30.0, 0.0, 0.0, 10.0, VEH),
+                                           (0.0, -29.0, np.pi / 2, 10.0, VEH)])
+    assert _closed_loop_gap("idm", sc) > 0.5
+    assert _closed_loop_gap("lane_graph", sc) < 0.0
