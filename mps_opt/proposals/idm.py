@@ -105,7 +105,14 @@ def _ordered(r: tuple[float, float]) -> tuple[float, float]:
     return r
 
 
+def _positive(r: tuple[float, float]) -> tuple[float, float]:
+    if r[0] <= 0:
+        raise ValueError(f"expected 0 < lo <= hi, got [{r[0]}, {r[1]}]")
+    return r
+
+
 Range = Annotated[tuple[float, float], BeforeValidator(_as_range), AfterValidator(_ordered)]
+PositiveRange = Annotated[Range, AfterValidator(_positive)]
 
 
 class _Strict(BaseModel):
@@ -120,8 +127,8 @@ class AgentParams(_Strict):
     current_share: float = Field(ge=0, le=1)
     T: Range
     s0: float = Field(ge=0)
-    a_max: Range
-    b: Range
+    a_max: PositiveRange
+    b: PositiveRange
     delta: float = Field(gt=0)
     b_max: float = Field(gt=0)
     stop_decel: float = Field(gt=0)
@@ -340,7 +347,7 @@ class IDMProposal:
         v0 = np.where(use_cur, draw("v0_current_factor", draws[0]) * v_i[:, None],
                       draw("v0_limit_factor", draws[1]) * limit[:, None])
         v0 = np.maximum(v0, 0.5)
-        T, a_max, b = draw("T", draws[2]), draw("a_max", draws[3]), np.maximum(draw("b", draws[4]), 0.1)
+        T, a_max, b = draw("T", draws[2]), draw("a_max", draws[3]), draw("b", draws[4])
         front0 = r_arc0[e_row] + 0.5 * length[e_owner]
         s_idm = _integrate_idm(v_i, v0, T, a_max, b, prm["s0"], prm["delta"], prm["b_max"],
                                lead_b - front0[:, None], lead_v, dt)     # [E, P, F]

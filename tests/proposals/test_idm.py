@@ -205,6 +205,7 @@ def test_log_prob_is_the_sum_of_the_drawn_modes():
     ({"no_such_key": 1}, "no_such_key"),
     ({"interaction": {"time_margin": -1}}, "interaction.time_margin"),
     ({"vehicle": {"a_max": [2.0, 1.0]}}, "vehicle.a_max"),
+    ({"cyclist": {"b": 0}}, "cyclist.b"),
 ])
 def test_bad_options_are_config_errors_naming_the_key(options, key):
     with pytest.raises(ConfigError, match=f"'{key}"):
