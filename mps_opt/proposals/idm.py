@@ -63,7 +63,8 @@ rollouts cost one):
    agent independently; log_prob is the sum of the drawn modes' log probabilities.
 
 Pedestrians, other types and moving agents without a lane match: perturbed constant
-velocity, as lane_graph. Defaults live in ``idm.yaml`` beside this module; options given
+velocity, as lane_graph. A walking pedestrian whose path a vehicle reaches clearly first
+(the case where the vehicle does not yield) waits before it until the vehicle is through. Defaults live in ``idm.yaml`` beside this module; options given
 to the constructor override them key by key and are validated (ConfigError naming the
 key). Deterministic for a given generator state.
 """
@@ -90,6 +91,7 @@ from mps_opt.scene import SceneHistory
 _VEH, _PED, _CYC = int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST)
 _MAX_PATH_POINTS = 160     # per agent: caps the predicted path at 160 x path_step
 _LEADER_QUERY_K = 32       # lane points per path point (nearest first)
+_SCENE_SHIFT = 1e6         # m: x offset that keeps the scenes apart in one KD-tree
 
 
 # ------------------------------------------------------------------ options
@@ -238,17 +240,29 @@ class IDMProposal:
                               history.heading[:, :, -1, None]], -1).reshape(K, -1)
         _, first_k, scene_of = np.unique(now, axis=0, return_index=True, return_inverse=True)
         scene_of = scene_of.reshape(-1)
-        modes = self._modes(idx, history, first_k, F, rng)
+        modes, waits = self._modes(idx, history, first_k, F, rng)
         kk, nn = np.nonzero(np.broadcast_to(laneish, (K, N)))
         owned = None if modes is None else (kk, nn, scene_of[kk] * N + nn, len(first_k) * N, modes)
-        return self._lanes._assemble(history, F, J, uniform, noise, owned)
+        ps = self._lanes._assemble(history, F, J, uniform, noise, owned)
+        if waits is not None:
+            # Pedestrians walk straight lines from "now": re-timing a line is a gather of
+            # its points at the source steps (0 = the current position).
+            wo, src = waits
+            wk, wn = np.nonzero(np.isin(scene_of[:, None] * N + np.arange(N)[None, :], wo))
+            src_kn = src[np.searchsorted(wo, scene_of[wk] * N + wn)]          # [W, F]
+            xy0 = history.xy[wk, wn, -1][:, None, None, :]                     # [W, 1, 1, 2]
+            step = (ps.anchors[wk, :, wn, -1] - xy0[:, 0]) / F                 # [W, J, 2]
+            ps.anchors[wk, :, wn] = xy0 + step[:, :, None, :] * src_kn[:, None, :, None]
+            ps.goals[wk, :, wn] = ps.anchors[wk, :, wn, -1]
+        return ps
 
     # ------------------------------------------------------------ the modes
     def _modes(self, idx: MapIndex, history: SceneHistory, first_k: np.ndarray, F: int,
                rng: np.random.Generator):
         """Modes of the owners o = g * N + n (scene g = rollout first_k[g], agent n):
         (owner [M] sorted, log prob [M] normalized per owner, anchors [M, F, 2]), None
-        when no owner has a mode."""
+        when no owner has a mode; and the pedestrians' waits (see
+        :meth:`_pedestrian_waits`)."""
         o_ = self.options
         N, G, dt = history.num_agents, len(first_k), history.dt
         t = dt * np.arange(1, F + 1)
@@ -321,6 +335,7 @@ class IDMProposal:
         best_row[laneish[has_route]] = u_start[own_u][has_route]
         p_owner, p_time, p_xy, p_dir = self._paths(idx, pos, vel, hdg, speed, moving, best_row,
                                                     r_route, r_arc0, F * dt)
+        waits = self._pedestrian_waits(N, typ, width, moving, p_owner, p_time, p_xy, F, dt)
 
         # 4. Virtual leaders of every row, then the nearest per step.
         tk = dt * np.arange(F)                                 # times of the IDM updates
@@ -378,7 +393,7 @@ class IDMProposal:
         stay = np.broadcast_to(pos[stay_owner][:, None], (len(stay_owner), F, 2))
         m_owner = np.concatenate([m_owner, lane_owner, stay_owner])
         if not len(m_owner):
-            return None
+            return None, waits
         m_logp = np.concatenate([m_logp, np.full(len(lane_owner), np.log(o_.cv_weight)),
                                  np.full(len(rest), np.log1p(-o_.start_prior) + np.log1p(-o_.cv_weight)),
                                  np.zeros(len(parked))])
@@ -386,7 +401,7 @@ class IDMProposal:
         order = np.argsort(m_owner, kind="stable")
         m_owner, m_logp, m_anchor = m_owner[order], m_logp[order], m_anchor[order]
         m_logp = m_logp - _group_logsumexp(m_logp, m_owner, G * N)[m_owner]
-        return m_owner, m_logp, m_anchor
+        return (m_owner, m_logp, m_anchor), waits
 
     # ------------------------------------------------------ predicted paths
     def _paths(self, idx, pos, vel, hdg, speed, moving, best_row, r_route, r_s0, horizon_s):
@@ -506,6 +521,53 @@ class IDMProposal:
                 out.append((rp[rq], re, u_len[nu_q] + along[rq] - front[re], lat_r[rq], cos_r[rq],
                             np.arctan2(u_tan[nu_q, 1], u_tan[nu_q, 0])))
         return tuple(np.concatenate(col) for col in zip(*out))
+
+    # ------------------------------------------------------- pedestrians wait
+    def _pedestrian_waits(self, N, typ, width, moving, p_owner, p_time, p_xy, F, dt):
+        """Walking pedestrians wait for a vehicle that reaches their path clearly first
+        (``time_margin`` before them) and is still there when they arrive (until it left
+        + ``clear_buffer``; a vehicle at rest, for ever): half a second before their path
+        meets the vehicle's, until it is clear. (owners [W] sorted, source step [W, F]:
+        the step of the pedestrian's straight line shown at steps 1..F) or None."""
+        it = self.options.interaction
+        ped = np.flatnonzero((typ[p_owner] == _PED) & moving[p_owner])
+        veh = np.flatnonzero(np.isin(typ[p_owner], (_VEH, _CYC)))
+        if not len(ped) or not len(veh):
+            return None
+        shift = lambda pt: np.stack([(p_owner[pt] // N) * _SCENE_SHIFT, np.zeros(len(pt))], -1)  # noqa: E731
+        near = cKDTree(p_xy[ped] + shift(ped)).sparse_distance_matrix(
+            cKDTree(p_xy[veh] + shift(veh)), float(width.max()) + it.pedestrian_margin,
+            output_type="ndarray")
+        a, b = ped[near["i"]], veh[near["j"]]
+        pa, pb = p_owner[a], p_owner[b]
+        # The distance at which vehicles consider the pedestrian (so that the two sides
+        # agree on who goes first).
+        ok = near["v"] <= 0.5 * (width[pa] + width[pb]) + it.pedestrian_margin
+        a, b, pa, pb = a[ok], b[ok], pa[ok], pb[ok]
+        if not len(a):
+            return None
+        key = pa * len(typ) + pb
+        order = np.argsort(key, kind="stable")
+        a, b, pa, pb, key = a[order], b[order], pa[order], pb[order], key[order]
+        head = np.flatnonzero(np.concatenate([[True], np.diff(key) != 0]))
+        t1 = np.minimum.reduceat(p_time[a], head)
+        t2_in = np.minimum.reduceat(p_time[b], head)
+        t2_out = np.where(moving[pb[head]], np.maximum.reduceat(p_time[b], head), np.inf)
+        wait = (t1 > 0) & (t2_in < t1 - it.time_margin) & (t2_out + it.clear_buffer > t1)
+        if not wait.any():
+            return None
+        # Per pedestrian the conflict it meets first.
+        wp, t1, release = pa[head][wait], t1[wait], t2_out[wait] + it.clear_buffer
+        order = np.lexsort((t1, wp))
+        wp, t1, release = wp[order], t1[order], release[order]
+        first = np.concatenate([[True], np.diff(wp) != 0])
+        wp, t1, release = wp[first], t1[first], release[first]
+        f_stop = np.clip(np.floor((t1 - 0.5) / dt), 0, F)
+        f_go = np.clip(np.ceil(np.minimum(release, 2 * F * dt) / dt), f_stop, F)
+        f = np.arange(1, F + 1)[None, :]
+        src = np.where(f <= f_stop[:, None], f,
+                       np.where(f <= f_go[:, None], f_stop[:, None], f - (f_go - f_stop)[:, None]))
+        return wp, src.astype(np.float64)
 
     # ------------------------------------------------------- virtual leaders
     def _leaders(self, idx, G, N, e_owner, e_row, r_route, r_s0, r_limit, d_stop, stop_kind,

@@ -117,6 +117,30 @@ def test_one_of_two_crossing_agents_yields(xa, yb):
     assert overlap(LaneGraphProposal())[0].mean() > 0.5
 
 
+def test_pedestrian_waits_for_a_car_that_arrives_clearly_first():
+    # The car (4 m/s) reaches the crossing point about 1 s from now, the pedestrian
+    # (1.4 m/s, walking north towards the lane) about 3 s from now.
+    lanes = [Lane(id=1, points=straight(-100, 100), speed_limit_mph=25)]
+    car, ped = (-6.0, 0.0, 0.0, 4.0, VEH), (0.0, -6.5, np.pi / 2, 1.4, PED)
+
+    def ped_y(agents):
+        sc = make_scenario(lanes, agents)
+        ps = IDMProposal(cv_weight=1e-6).propose(initial_history(sc, np.arange(len(agents)), 1),
+                                                 80, 60, np.random.default_rng(0))
+        return ps.anchors[0, :, -1, :, 1], ps                        # [J, F] y (m)
+
+    y, ps = ped_y([car, ped])
+    speed = np.abs(np.diff(y, axis=1)) / 0.1
+    held = (speed < 1e-9).sum(1)
+    assert np.all(held >= 5)                                          # waits >= 0.5 s,
+    assert y[:, :20].max() < -1.5                                     # off the lane while the car passes
+    assert np.all(ps.anchors[0, :, 0, -1, 0] > 20.0)                  # the car goes on
+    alone, _ = ped_y([(-60.0, 30.0, 0.0, 0.0, VEH), ped])            # no car near its path
+    assert np.all((np.abs(np.diff(alone, axis=1)) / 0.1 < 1e-9).sum(1) == 0)
+    lag = alone[:, 40] - y[:, 40]                                     # the same draws, no wait
+    assert np.all(lag >= 0) and lag.mean() > 0.5
+
+
 def test_red_light_is_a_stopped_leader_at_the_stop_point():
     sc = make_scenario([Lane(id=1, points=straight(-50, 200), speed_limit_mph=30)],
                        [(0.0, 0.0, 0.0, 10.0, VEH), (5.0, 10.0, 0.0, 1.0, PED)],
