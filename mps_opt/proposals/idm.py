@@ -335,7 +335,7 @@ class IDMProposal:
         best_row[laneish[has_route]] = u_start[own_u][has_route]
         p_owner, p_time, p_xy, p_dir = self._paths(idx, pos, vel, hdg, speed, moving, best_row,
                                                     r_route, r_arc0, F * dt)
-        waits = self._pedestrian_waits(N, typ, width, moving, p_owner, p_time, p_xy, F, dt)
+        waits = self._pedestrian_waits(N, typ, width, moving, p_owner, p_time, p_xy, p_dir, F, dt)
 
         # 4. Virtual leaders of every row, then the nearest per step.
         tk = dt * np.arange(F)                                 # times of the IDM updates
@@ -523,8 +523,9 @@ class IDMProposal:
         return tuple(np.concatenate(col) for col in zip(*out))
 
     # ------------------------------------------------------- pedestrians wait
-    def _pedestrian_waits(self, N, typ, width, moving, p_owner, p_time, p_xy, F, dt):
-        """Walking pedestrians wait for a vehicle that reaches their path clearly first
+    def _pedestrian_waits(self, N, typ, width, moving, p_owner, p_time, p_xy, p_dir, F, dt):
+        """Walking pedestrians wait for a vehicle that crosses their path (an angle above
+        ``same_heading`` either way) and reaches it clearly first
         (``time_margin`` before them) and is still there when they arrive (until it left
         + ``clear_buffer``; a vehicle at rest, for ever): half a second before their path
         meets the vehicle's, until it is clear. (owners [W] sorted, source step [W, F]:
@@ -540,9 +541,12 @@ class IDMProposal:
             output_type="ndarray")
         a, b = ped[near["i"]], veh[near["j"]]
         pa, pb = p_owner[a], p_owner[b]
-        # The distance at which vehicles consider the pedestrian (so that the two sides
-        # agree on who goes first).
-        ok = near["v"] <= 0.5 * (width[pa] + width[pb]) + it.pedestrian_margin
+        # A moving vehicle: the distance at which it considers the pedestrian (so that
+        # the two sides agree on who goes first); one at rest: only the boxes touching
+        # (pedestrians walk past parked cars).
+        ok = near["v"] <= 0.5 * (width[pa] + width[pb]) + np.where(moving[pb], it.pedestrian_margin, 0.0)
+        # Crossing paths only: a pedestrian walking along the road does not wait.
+        ok &= np.abs((p_dir[a] * p_dir[b]).sum(1)) < np.cos(it.same_heading)
         a, b, pa, pb = a[ok], b[ok], pa[ok], pb[ok]
         if not len(a):
             return None
