@@ -377,7 +377,8 @@ class IDMProposal:
         # from rest beside the lane centre must not slide sideways (into a parked car).
         blend = np.maximum(v_i * o_.blend_seconds, o_.blend_min_distance)
         w = 1.0 - _smoothstep(s_idm / blend[:, None, None]).reshape(E * P, F)
-        m_anchor = center + offset[:, None, :] * w[:, :, None]
+        m_anchor = center
+        m_anchor += offset[:, None, :] * w[:, :, None]
         m_owner = np.repeat(e_owner, P)
         start = np.where(moving[e_owner], 0.0, np.log(o_.start_prior))
         m_logp = np.repeat(r_lw[e_row] + start - np.log(P), P) + np.log1p(-o_.cv_weight)
@@ -698,12 +699,13 @@ def _route_points(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarray
     """Points [M, F, 2] at arc lengths s [M, F] (m) along routes [M], as lane_graph's
     ``_interp_routes``, except that s < 0 lies before the start, straight back along the
     first tangent."""
-    used, inv = np.unique(route, return_inverse=True)
-    grids = [idx.routes[r].grid for r in used]
-    start = np.stack([g[1] - g[0] for g in grids])
-    start /= np.maximum(np.linalg.norm(start, axis=1, keepdims=True), 1e-9)
-    out = _interp_routes(idx, route, np.maximum(s, 0.0))
-    out += np.minimum(s, 0.0)[..., None] * start[inv.reshape(-1)][:, None, :]
+    out = _interp_routes(idx, route, s)            # clips s < 0 to the start
+    rows, cols = np.nonzero(s < 0)
+    if len(rows):
+        used, inv = np.unique(route[rows], return_inverse=True)
+        start = np.stack([idx.routes[r].grid[1] - idx.routes[r].grid[0] for r in used])
+        start /= np.maximum(np.linalg.norm(start, axis=1, keepdims=True), 1e-9)
+        out[rows, cols] += s[rows, cols][:, None] * start[inv.reshape(-1)]
     return out
 
 
