@@ -63,10 +63,12 @@ rollouts cost one):
    agent independently; log_prob is the sum of the drawn modes' log probabilities.
 
 Pedestrians, other types and moving agents without a lane match: perturbed constant
-velocity, as lane_graph. A walking pedestrian whose path a vehicle reaches clearly first
-(the case where the vehicle does not yield) waits before it until the vehicle is through. Defaults live in ``idm.yaml`` beside this module; options given
-to the constructor override them key by key and are validated (ConfigError naming the
-key). Deterministic for a given generator state.
+velocity, as lane_graph. A walking pedestrian whose path a vehicle crosses clearly first
+(the case where the vehicle does not yield) waits before it until the vehicle is through.
+
+Defaults live in ``idm.yaml`` beside this module; options given to the constructor
+override them key by key and are validated (ConfigError naming the key). Deterministic
+for a given generator state.
 """
 
 from __future__ import annotations
