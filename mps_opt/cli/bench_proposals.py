@@ -18,7 +18,7 @@ import json
 import os
 from pathlib import Path
 
-DEFAULT_PROPOSALS = ("constant_velocity", "lane_graph", "learned")
+DEFAULT_PROPOSALS = ("constant_velocity", "lane_graph", "idm", "learned")
 
 
 def shared_tfrecord_dir() -> Path | None:

@@ -31,7 +31,7 @@ def register(sub) -> None:
                         "real scenario 637f20cafde22ff8)")
     p.add_argument("--formulation", help="formulation preset (formulations/*.yaml) or YAML path")
     p.add_argument("--solver", help="solver preset (solvers/*.yaml); default: the formulation's")
-    p.add_argument("--proposal", help="proposal model: constant_velocity, lane_graph, learned, "
+    p.add_argument("--proposal", help="proposal model: constant_velocity, lane_graph, idm, learned, "
                                       "or package.module:Class")
     p.add_argument("--rollouts", type=int, help="rollouts per scenario (default 32)")
     p.add_argument("--candidates", type=int, help="joint candidates per replan (default 60)")

@@ -41,7 +41,7 @@ def tiny_scene() -> Scenario:
 
 
 FORMULATIONS = [("no_refinement", None), ("two_step", "closed_form"), ("two_step", "gauss_newton"),
-                ("constrained_qp", None), ("scp", None), ("nlp", None)]
+                ("factorized", None), ("constrained_qp", None), ("scp", None), ("nlp", None)]
 
 
 @pytest.mark.parametrize("formulation,solver", FORMULATIONS)
@@ -64,7 +64,7 @@ def test_every_formulation_runs_the_loop(formulation, solver):
     assert np.all(travelled > 10.0)
 
 
-@pytest.mark.parametrize("proposal", ["constant_velocity", "lane_graph", "learned"])
+@pytest.mark.parametrize("proposal", ["constant_velocity", "lane_graph", "idm", "learned"])
 def test_every_proposal_model_runs_the_loop(proposal):
     if proposal == "learned":
         pytest.importorskip("torch")
