@@ -128,7 +128,7 @@ def pair_tables(xy: np.ndarray, heading: np.ndarray, valid: np.ndarray, length, 
     agent = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1).astype(np.float32)
     thr2 = (thr[ii, mm] ** 2).astype(np.float32)
     table = np.zeros((E, M, M), np.float32)
-    from mps_opt.factors._pairwise_kernel import fill_tables
+    from mps_opt.factors._kernels import fill_tables
 
     fill_tables(px, py, cs, sn, vt, agent, ek.astype(np.int64), ii.astype(np.int64),
                 mm.astype(np.int64), ptr, steps_of, thr2, np.float32(params.cutoff ** 2), table)

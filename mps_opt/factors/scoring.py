@@ -41,8 +41,41 @@ def obstacle_energy(xy: np.ndarray, heading: np.ndarray, length, width,
 
     xy [K, J, N, F, 2] (m, the frame of ``index``), heading [K, J, N, F] (rad),
     length, width [N] (m), present [K, N] (None: all); cos_sin: optional precomputed
-    (cos, sin) of heading.
+    (cos, sin) of heading. The cell lookups in numpy, the fields in a compiled kernel
+    (numba); equal to :func:`obstacle_energy_reference` to float32 rounding.
     """
+    K, J, N, F = heading.shape
+    if len(index.points) == 0 or K * J * N * F == 0 or len(index.table_xy) == 0:
+        return np.zeros((K, J, N))
+    from mps_opt.factors._kernels import obstacle_fields
+
+    sl, sw = params.sigmas(length, width)
+    C, S = cos_sin if cos_sin is not None else (np.cos(heading), np.sin(heading))
+    xyf = np.asarray(xy).reshape(-1, 2)
+    Cf = np.ascontiguousarray(C, dtype=np.float32).reshape(-1)
+    Sf = np.ascontiguousarray(S, dtype=np.float32).reshape(-1)
+    agent = np.stack([1.0 / sl, 1.0 / sw, params.reach(length, width)], 1).astype(np.float32)
+    lower = (index.table_d0 - np.float32(index.cell * 0.70711)).astype(np.float32)
+    out = np.zeros(K * J * N * F, np.float32)
+    M = xyf.shape[0]
+    step = _CHUNK * 16
+    for start in range(0, M, step):
+        p = np.ascontiguousarray(xyf[start:start + step], dtype=np.float32)
+        cells = np.ascontiguousarray(index.cells(p), dtype=np.int64)
+        obstacle_fields(p, Cf[start:start + step], Sf[start:start + step], cells,
+                        index.table_xy, lower, agent, start, N, F,
+                        np.float32(params.cutoff ** 2), out[start:start + step])
+    e = out.reshape(K, J, N, F).sum(-1, dtype=np.float64)
+    if present is not None:
+        e = e * present[:, None, :]
+    return e
+
+
+def obstacle_energy_reference(xy: np.ndarray, heading: np.ndarray, length, width,
+                              index: RoadEdgeIndex, params: FieldParams,
+                              present: np.ndarray | None = None, cos_sin=None) -> np.ndarray:
+    """The definition of :func:`obstacle_energy` in plain numpy (the scorer's
+    implementation before the compiled kernel, kept as the tests' reference)."""
     K, J, N, F = heading.shape
     sl, sw = params.sigmas(length, width)
     c2 = np.float32(params.cutoff ** 2)
@@ -163,7 +196,7 @@ def collision_energy(xy: np.ndarray, heading: np.ndarray, length, width,
     if rows is None:
         return out
     kk, ii, mm, tt, thr = rows
-    from mps_opt.factors._pairwise_kernel import joint_collision
+    from mps_opt.factors._kernels import joint_collision
 
     C, S = cos_sin if cos_sin is not None else (np.cos(heading), np.sin(heading))
     lay = lambda a: np.ascontiguousarray(np.moveaxis(a, 1, -1), dtype=np.float32)  # noqa: E731

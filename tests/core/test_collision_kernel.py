@@ -28,3 +28,23 @@ def test_compiled_collision_energy_equals_reference(real_history):
     assert ref.max() > 1.0 and (ref > 0).sum() > 100  # the scene has close pairs
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)
     assert got[0, :, 3].max() == 0.0
+
+
+def test_compiled_obstacle_energy_equals_reference(real_history, real_scenario):
+    from mps_opt.factors.graph import edge_index
+    from mps_opt.factors.scoring import obstacle_energy, obstacle_energy_reference
+    from mps_opt.proposals.registry import build_proposal
+
+    proposals = build_proposal("lane_graph").propose(real_history, 80, 20, np.random.default_rng(2))
+    f = load_formulation("two_step")
+    batch = prepare(real_history, proposals, 0.1)
+    states = np.asarray(f.smooth(batch).solution)
+    K, J, N, F = batch.shape
+    h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
+                               0.5).astype(np.float32)
+    index = edge_index(real_scenario, batch.origin, f.scorer.edges, 10.0)
+    args = (states[..., :2], h, batch.length, batch.width, index, f.scorer.fields, batch.present)
+    ref = obstacle_energy_reference(*args)
+    got = obstacle_energy(*args)
+    assert ref.max() > 1.0 and (ref > 0).sum() > 50
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)

@@ -1,4 +1,7 @@
-"""The compiled inner loop of :func:`mps_opt.factors.pairwise.pair_tables` (numba).
+"""The compiled inner loops of the f_O and f_C energies (numba): the pairwise tables of
+:func:`mps_opt.factors.pairwise.pair_tables` and the joint scorer's
+:func:`~mps_opt.factors.scoring.collision_energy` and
+:func:`~mps_opt.factors.scoring.obstacle_energy`.
 
 ``_box_min_m2`` is the scalar form of :func:`mps_opt.factors.scoring.box_min_m2` (the
 smallest squared Mahalanobis radius of the 9 box points of agent m in agent i's field);
@@ -7,8 +10,15 @@ tests check the tables against the joint scorer, which uses the array form.
 
 from __future__ import annotations
 
+import threading
+
 import numba
 import numpy as np
+
+# numba's parallel kernels may be launched from the scorer's threads; its fallback
+# threading layer (workqueue) must not run two launches at once, so every launch holds
+# this lock (the kernels are parallel inside).
+_LAUNCH = threading.Lock()
 
 
 @numba.njit(cache=True, inline="always")
@@ -35,7 +45,7 @@ def _box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
 
 
 @numba.njit(cache=True, parallel=True)
-def fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, table):
+def _fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, table):
     """table[e, a, b] += v_im^2 + v_mi^2 over the near steps of edge e.
 
     px, py, cs, sn: [K, N, F, M] positions and cos / sin of headings (padding slots: NaN
@@ -103,7 +113,7 @@ def fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, 
 
 
 @numba.njit(cache=True, parallel=True)
-def joint_collision(px, py, cs, sn, agent, kk, ii, mm, tt, starts, thr2, c2, out):
+def _joint_collision(px, py, cs, sn, agent, kk, ii, mm, tt, starts, thr2, c2, out):
     """out[k, j, i] += v_im^2 and out[k, j, m] += v_mi^2 for every near (k, pair, t) row
     and every joint sample j (both agents take sample j): the joint scorer's f_C.
 
@@ -145,3 +155,55 @@ def joint_collision(px, py, cs, sn, agent, kk, ii, mm, tt, starts, thr2, c2, out
                                      hl_i, hw_i)
                     if m2 < c2:
                         out[k, j, m] += np.exp(-m2)
+
+
+@numba.njit(cache=True, parallel=True)
+def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, out):
+    """out[q] = exp(-min m^2) over the nearby road-edge points of state q (0 beyond the
+    cutoff), for states q = start + 0.. of a flat [K, J, N, F] array.
+
+    p [Q, 2], c, s [Q]: positions and cos / sin of headings; cells [Q]: table row of each
+    state's cell (-1: no point); table_xy [U, k, 2]; lower [U]: a lower bound on the
+    distance from any point of a cell to its points; agent [N, 3]: 1/sigma_l, 1/sigma_w,
+    reach (m).
+    """
+    Q = p.shape[0]
+    k = table_xy.shape[1]
+    for q in numba.prange(Q):
+        u = cells[q]
+        if u < 0:
+            continue
+        n = ((start + q) // F) % N
+        if lower[u] >= agent[n, 2]:  # no point of the cell within the field's reach
+            continue
+        il, iw = agent[n, 0], agent[n, 1]
+        x, y, cq, sq = p[q, 0], p[q, 1], c[q], s[q]
+        best = np.inf
+        for r in range(k):
+            dx = table_xy[u, r, 0] - x
+            dy = table_xy[u, r, 1] - y
+            a = (dx * cq + dy * sq) * il
+            b = (dy * cq - dx * sq) * iw
+            m2 = a * a + b * b
+            if m2 < best:
+                best = m2
+        if best < c2:
+            out[q] = np.exp(-best)
+
+
+def fill_tables(*args):
+    """:func:`_fill_tables`, one launch at a time."""
+    with _LAUNCH:
+        _fill_tables(*args)
+
+
+def joint_collision(*args):
+    """:func:`_joint_collision`, one launch at a time."""
+    with _LAUNCH:
+        _joint_collision(*args)
+
+
+def obstacle_fields(*args):
+    """:func:`_obstacle_fields`, one launch at a time."""
+    with _LAUNCH:
+        _obstacle_fields(*args)
