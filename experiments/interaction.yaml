@@ -5,6 +5,8 @@
 #
 #   mps-opt sweep experiments/interaction.yaml --out runs/interaction
 #   .venv/bin/python experiments/split_report.py runs/interaction/per_scenario.csv
+# (RESULTS.md ran the lane_graph cells and the idm cells into two directories, with
+# --cells, and passed both per_scenario.csv files to split_report.py.)
 name: interaction
 scenarios:
   - ${shared}/data/womd/tfrecord
@@ -20,3 +22,13 @@ cells:
   - name: factorized-lane_graph
     formulation: factorized
     proposal: lane_graph
+  - name: no_refinement-idm          # the rule-based IDM baseline
+    formulation: no_refinement
+    proposal: idm
+    set: {formulation.score: false}
+  - name: two_step-idm
+    formulation: two_step
+    proposal: idm
+  - name: factorized-idm
+    formulation: factorized
+    proposal: idm

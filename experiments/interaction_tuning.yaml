@@ -32,6 +32,16 @@ cells:
   - name: factorized-lane_graph
     formulation: factorized
     proposal: lane_graph
+  - name: no_refinement-idm
+    formulation: no_refinement
+    proposal: idm
+    set: {formulation.score: false}
+  - name: two_step-idm
+    formulation: two_step
+    proposal: idm
+  - name: factorized-idm
+    formulation: factorized
+    proposal: idm
   # variants tried on the tuning split (RESULTS.md has their numbers)
   - name: factorized-lane_graph-prior3
     formulation: factorized

@@ -2,8 +2,10 @@
 ``experiments/interaction_split.yaml``, each cell's mean and its paired difference from a
 reference cell (mean ± SE over the split's scenes, and on how many scenes it is higher).
 
-    .venv/bin/python experiments/split_report.py runs/interaction/per_scenario.csv \
+    .venv/bin/python experiments/split_report.py runs/interaction/per_scenario.csv [MORE.csv] \
         [--split experiments/interaction_split.yaml] [--against two_step-lane_graph]
+
+Several CSVs (sweeps run into different directories) are read as one table.
 
 Prints Markdown.
 """
@@ -39,18 +41,18 @@ def _mean_se(xs):
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("csv")
+    p.add_argument("csv", nargs="+")
     p.add_argument("--split", default=str(Path(__file__).with_name("interaction_split.yaml")))
     p.add_argument("--against", default="two_step-lane_graph")
     a = p.parse_args()
     try:
-        rows = list(csv.DictReader(open(a.csv, newline="")))
+        rows = [r for path in a.csv for r in csv.DictReader(open(path, newline=""))]
         split = yaml.safe_load(open(a.split))
     except (OSError, yaml.YAMLError) as e:
         _fail(f"{e}")
     cells = list(dict.fromkeys(r["cell"] for r in rows))
     if a.against not in cells:
-        _fail(f"{a.csv}: no cell {a.against!r}; cells: {', '.join(cells)}")
+        _fail(f"{', '.join(a.csv)}: no cell {a.against!r}; cells: {', '.join(cells)}")
     val = {(r["cell"], r["scenario_id"]): r for r in rows}
     for part in ("held_out", "tuning"):
         ids = [s for s in split[part] if any((c, s) in val for c in cells)]
