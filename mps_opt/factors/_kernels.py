@@ -10,6 +10,7 @@ tests check the tables against the joint scorer, which uses the array form.
 
 from __future__ import annotations
 
+import pickle
 import threading
 
 import numba
@@ -191,19 +192,34 @@ def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, ou
             out[q] = np.exp(-best)
 
 
+_UNCACHED: dict = {}
+
+
+def _launch(kernel, args):
+    """Run a cached kernel, one launch at a time. A cache file that cannot be read (cut
+    by a concurrent writer, or stale after an upgrade) is not fatal: the kernel is
+    compiled afresh in this process, without the cache."""
+    with _LAUNCH:
+        fn = _UNCACHED.get(kernel, kernel)
+        try:
+            fn(*args)
+        except (pickle.UnpicklingError, EOFError, OSError):
+            if fn is not kernel:
+                raise
+            fn = _UNCACHED[kernel] = numba.njit(parallel=True)(kernel.py_func)
+            fn(*args)
+
+
 def fill_tables(*args):
     """:func:`_fill_tables`, one launch at a time."""
-    with _LAUNCH:
-        _fill_tables(*args)
+    _launch(_fill_tables, args)
 
 
 def joint_collision(*args):
     """:func:`_joint_collision`, one launch at a time."""
-    with _LAUNCH:
-        _joint_collision(*args)
+    _launch(_joint_collision, args)
 
 
 def obstacle_fields(*args):
     """:func:`_obstacle_fields`, one launch at a time."""
-    with _LAUNCH:
-        _obstacle_fields(*args)
+    _launch(_obstacle_fields, args)

@@ -48,3 +48,27 @@ def test_compiled_obstacle_energy_equals_reference(real_history, real_scenario):
     got = obstacle_energy(*args)
     assert ref.max() > 1.0 and (ref > 0).sum() > 50
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch):
+    import pickle
+
+    from mps_opt.factors import _kernels
+
+    calls = []
+
+    class Broken:
+        py_func = staticmethod(lambda out: out.__setitem__(0, 7.0))
+
+        def __call__(self, *args):
+            calls.append(1)
+            raise pickle.UnpicklingError("pickle data was truncated")
+
+    broken = Broken()
+    monkeypatch.setattr(_kernels.numba, "njit", lambda **kw: (lambda f: f))
+    out = np.zeros(1)
+    _kernels._launch(broken, (out,))
+    assert calls == [1] and out[0] == 7.0
+    _kernels._launch(broken, (out,))  # the fresh copy is kept: no second failing call
+    assert calls == [1]
+    _kernels._UNCACHED.pop(broken)
