@@ -13,11 +13,12 @@ def register(sub) -> None:
                                         "several formulations side by side")
     p.add_argument("paths", nargs="*", metavar="PATH",
                    help="scenario files/directories (default: the bundled scenario)")
-    p.add_argument("--formulation", default="two_step",
+    p.add_argument("--formulation", default=None,
                    help="a formulation, or several separated by commas (timed side by side; "
-                        "ratios to the first)")
+                        "ratios to the first); FORMULATION+PROPOSAL picks a proposal model "
+                        "for that entry, e.g. two_step+lane_graph,factorized+idm")
     p.add_argument("--solver")
-    p.add_argument("--proposal", default="lane_graph")
+    p.add_argument("--proposal", help="default: the run default (see mps-opt simulate)")
     p.add_argument("--rollouts", type=int, default=32)
     p.add_argument("--candidates", type=int, default=60)
     p.add_argument("--replan-every", type=int, default=10)
@@ -32,16 +33,18 @@ def run(args) -> int:
     from mps_opt.sim.config import resolve_run_config
     from mps_opt.sim.loop import Simulator
 
-    names = [n.strip() for n in args.formulation.split(",") if n.strip()]
+    entries = [n.strip() for n in (args.formulation or "").split(",") if n.strip()] or [""]
     sims = []
-    for name in names:
+    for entry in entries:
+        name, _, proposal = entry.partition("+")
         config = resolve_run_config(
-            formulation=name, solver=args.solver if len(names) == 1 else None,
-            proposal=args.proposal,
+            formulation=name or None, solver=args.solver if len(entries) == 1 else None,
+            proposal=proposal or args.proposal,
             sim={"rollouts": args.rollouts, "candidates": args.candidates,
                  "replan_every": args.replan_every},
             overrides=parse_overrides(args.overrides))
         sims.append((config, Simulator(config)))
+    names = [f"{c.formulation['name']}+{c.proposal.name}" for c, _ in sims]
     rows = []
     for f in scenario_files(args.paths or [str(BUNDLED_SCENARIO)]):
         for scenario in iter_scenarios(f):
@@ -59,6 +62,7 @@ def run(args) -> int:
                        "score_seconds": round(stats.seconds.get("refine.score", 0.0), 3),
                        "ratio": round(seconds / first, 3) if first else None,
                        "formulation": config.formulation["name"], "solver": config.solver["name"],
+                       "proposal": config.proposal.name,
                        "rollouts": config.sim.rollouts, "candidates": config.sim.candidates,
                        "fallbacks": stats.fallbacks}
                 rows.append(row)
@@ -69,14 +73,14 @@ def run(args) -> int:
         from rich.table import Table
 
         config = sims[0][0]
-        table = Table(title=f"mps-opt bench simulate: {', '.join(names)}, {config.proposal.name}, "
+        table = Table(title=f"mps-opt bench simulate: {', '.join(names)}, "
                             f"K={config.sim.rollouts} J={config.sim.candidates} "
                             f"R={config.sim.replan_every}")
         for col in ("scenario", "agents", "formulation", "seconds", "cpu s", "proposal s",
                     "refine s", "score s", f"x {names[0]}"):
             table.add_column(col, justify="right")
         for r in sorted(rows, key=lambda r: r["agents"]):
-            table.add_row(r["scenario_id"], str(r["agents"]), r["formulation"],
+            table.add_row(r["scenario_id"], str(r["agents"]), f"{r['formulation']}+{r['proposal']}",
                           f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}",
                           f"{r['proposal_seconds']:.2f}", f"{r['refine_seconds']:.2f}",
                           f"{r['score_seconds']:.2f}", f"{r['ratio']:.2f}")

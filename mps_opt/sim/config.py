@@ -71,8 +71,15 @@ class SimConfig(_Strict):
         return self
 
 
+# The default run: per-agent selection on the pairwise factor graph over IDM proposals,
+# the combination that scored best on the tuning split of the shared real scenes
+# (RESULTS.md); ``--formulation two_step --proposal lane_graph`` is the paper's inference.
+DEFAULT_FORMULATION = "factorized"
+DEFAULT_PROPOSAL = "idm"
+
+
 class ProposalConfig(_Strict):
-    name: str = "lane_graph"
+    name: str = DEFAULT_PROPOSAL
     options: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -230,7 +237,7 @@ def resolve_run_config(
         fconf = validate_config("formulation", merged, f"{where} (formulation)")
         form_changed = False
     else:
-        fconf = load_preset("formulation", "two_step", f_over)
+        fconf = load_preset("formulation", DEFAULT_FORMULATION, f_over)
         form_changed = True
 
     solver_data = data.get("solver")

@@ -12,11 +12,11 @@ SCENE = Path(__file__).resolve().parents[1] / "data" / "gpudrive_tfrecord-00000-
 
 def test_bench_simulate_side_by_side():
     out = subprocess.run([sys.executable, "-m", "mps_opt", "bench", "simulate", str(SCENE),
-                          "--formulation", "two_step,factorized", "--rollouts", "1",
+                          "--formulation", "two_step+lane_graph,factorized", "--rollouts", "1",
                           "--candidates", "8", "--json"],
                          capture_output=True, text=True, check=True)
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
-    assert [r["formulation"] for r in rows] == ["two_step", "factorized"]
+    assert [(r["formulation"], r["proposal"]) for r in rows] == [("two_step", "lane_graph"), ("factorized", "idm")]
     assert rows[0]["ratio"] == 1.0
     assert abs(rows[1]["ratio"] - rows[1]["seconds"] / rows[0]["seconds"]) < 0.01
     assert len({r["scenario_id"] for r in rows}) == 1 and rows[0]["agents"] > 1
