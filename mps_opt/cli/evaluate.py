@@ -19,14 +19,12 @@ CONFIGS = ("2024", "2024_pip167", "2025")
 def read_scenario_entries(path: Path) -> list[tuple]:
     """[(Scenario, scenario proto or None)] of one file; the proto is kept for TFRecords
     so the official code sees exactly the recorded scenario."""
-    from mps_opt.data.loading import _is_json
+    from mps_opt.data.loading import _is_json, _is_pickle, iter_scenarios
 
     if not path.exists():
         raise InputError(path, "no such file")
-    if _is_json(path):
-        from mps_opt.data.gpudrive_json import load_json_scenario
-
-        return [(load_json_scenario(path), None)]
+    if _is_json(path) or _is_pickle(path):
+        return [(scenario, None) for scenario in iter_scenarios(path)]
     from mps_opt.data.womd import iter_scenario_protos, scenario_from_proto
 
     out = []

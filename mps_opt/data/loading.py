@@ -1,5 +1,6 @@
-"""One entry point for scenario files: TFRecords of Scenario protos or GPUDrive/Nocturne
-JSON, single files or directories."""
+"""One entry point for scenario files: TFRecords of Scenario protos, GPUDrive/Nocturne
+JSON or ScenarioNet pickles, single files or directories (a ScenarioNet database folder
+expands to the scenes its summary lists)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,10 @@ def _is_json(path: Path) -> bool:
     return path.suffix.lower() == ".json"
 
 
+def _is_pickle(path: Path) -> bool:
+    return path.suffix.lower() == ".pkl"
+
+
 def _is_tfrecord(path: Path) -> bool:
     name = path.name.lower()
     return name.endswith(_TFRECORD_SUFFIXES) or ".tfrecord-" in name or "tfrecord" in path.suffix
@@ -28,10 +33,16 @@ def scenario_files(paths) -> list[Path]:
     """Expand files and directories into the scenario files they hold (sorted)."""
     out: list[Path] = []
     for p in [Path(p) for p in ([paths] if isinstance(paths, (str, os.PathLike)) else paths)]:
-        if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and (_is_json(q) or _is_tfrecord(q)))
+        from mps_opt.data import scenarionet
+
+        if scenarionet.is_database(p):
+            out.extend(scenarionet.database_files(p))
+        elif p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and (
+                _is_json(q) or _is_tfrecord(q)
+                or (_is_pickle(q) and q.name not in scenarionet.DATABASE_FILES)))
             if not found:
-                raise InputError(p, "directory holds no .tfrecord or .json scenario files")
+                raise InputError(p, "directory holds no .tfrecord, .json or .pkl scenario files")
             out.extend(found)
         elif p.exists():
             out.append(p)
@@ -41,12 +52,17 @@ def scenario_files(paths) -> list[Path]:
 
 
 def iter_scenarios(path: str | os.PathLike) -> Iterator[Scenario]:
-    """Yield every scenario of one file (a TFRecord may hold many; a JSON holds one)."""
+    """Yield every scenario of one file (a TFRecord may hold many; a JSON or a scene
+    pickle holds one)."""
     path = Path(path)
     if _is_json(path):
         from mps_opt.data.gpudrive_json import load_json_scenario
 
         yield load_json_scenario(path)
+    elif _is_pickle(path):
+        from mps_opt.data.scenarionet import iter_scenarionet
+
+        yield from iter_scenarionet(path)
     else:
         from mps_opt.data.womd import iter_tfrecord_scenarios
 

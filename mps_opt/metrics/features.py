@@ -8,11 +8,12 @@ features are then cut to the future steps. Box sizes are the log's at the curren
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
-from mps_opt.data.agents import eval_agent_ids, sim_agent_indices
+from mps_opt.data.agents import eval_agent_ids, sim_agent_indices, wosac_mismatch
 from mps_opt.data.types import ObjectType, Scenario
 from mps_opt.errors import MpsOptError, RolloutsError
 from mps_opt.metrics import interaction, kinematics, road
@@ -62,6 +63,9 @@ def scene_samples(scenario: Scenario, rollouts: Rollouts) -> SceneSamples:
     """Align the rollouts with the scenario's sim agents (track order)."""
     tr = scenario.tracks
     cur = scenario.current_time_index
+    mismatch = wosac_mismatch(scenario)
+    if mismatch:  # e.g. a nuScenes or nuPlan scene: the scores are not comparable
+        warnings.warn(f"{scenario.source or scenario.scenario_id}: {mismatch}", stacklevel=3)
     idx = sim_agent_indices(scenario)
     ids = tr.object_id[idx]
     pos = {int(o): i for i, o in enumerate(rollouts.object_id)}

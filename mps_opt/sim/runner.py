@@ -44,12 +44,12 @@ def _atomic_write_text(path: Path, text: str) -> None:
 
 def list_jobs(paths: Iterable[str | os.PathLike]) -> list[Job]:
     """Expand files/directories into jobs, one per scenario record."""
-    from mps_opt.data.loading import _is_json, scenario_files
+    from mps_opt.data.loading import _is_json, _is_pickle, scenario_files
     from mps_opt.data.tfrecord import iter_records
 
     jobs = []
     for f in scenario_files(list(paths)):
-        if _is_json(f):
+        if _is_json(f) or _is_pickle(f):
             jobs.append(Job(str(f), 0))
         else:
             # A corrupt record becomes a job that fails with the reader's error; the
