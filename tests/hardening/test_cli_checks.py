@@ -69,7 +69,7 @@ def test_resume_is_keyed_by_the_config(capsys, tmp_path):
     # another seed and formulation into the same directory: refused, outputs untouched
     code, _, err = run(capsys, "simulate", REAL, *SMALL, "--seed", "7", "--formulation",
                        "no_refinement", "--out", out)
-    one_line(code, err, str(out), "another config", "sim.seed", "--no-resume", "--out")
+    one_line(code, err, str(out), "another config", "differs at", "--no-resume", "--out")
     assert rollouts.read_bytes() == first
     # submission metadata changes no rollout: still resumes
     code, text, _ = run(capsys, "simulate", REAL, *SMALL, "--out", out, "--json",
