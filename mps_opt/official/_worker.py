@@ -37,7 +37,8 @@ def main(argv) -> None:
     try:
         import tensorflow as tf
     except ImportError as e:
-        _fail(3, f"tensorflow is not installed ({e}); pip install 'mps-opt[official]'")
+        _fail(3, f"tensorflow is not installed in {sys.executable} ({e}); run ./setup.sh "
+                 "to make the oracle environment .venv/oracle")
     threads = int(os.environ.get("MPS_OPT_TF_THREADS", "0"))
     if threads > 0:  # keep a background check from taking every core
         tf.config.threading.set_intra_op_parallelism_threads(threads)

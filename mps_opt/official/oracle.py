@@ -1,7 +1,11 @@
 """The official WOSAC metrics as an oracle: one scenario, its rollouts, one config.
 
-Each call runs the official waymo-open-dataset code in a subprocess (TensorFlow never
-enters our process; two package versions can be used side by side):
+Each call runs the official waymo-open-dataset code in a subprocess of the oracle's own
+Python (TensorFlow never enters our process, the core runs on numpy 2 while the oracle
+keeps TensorFlow 2.18's numpy 1.x, and two package versions can be used side by side).
+That Python is :func:`oracle_python`: ``$MPS_OPT_ORACLE_PYTHON``, else the environment
+``.venv/oracle`` that setup.sh makes from ``oracle-requirements.txt``, else this Python
+when TensorFlow is importable here.
 
 - ``"2024"``: pip ``waymo-open-dataset-tf-2-12-0==1.6.4`` with
   ``challenge_2024_config.textproto`` -- the 2024 leaderboard metric. 1.6.4 is a side
@@ -48,16 +52,38 @@ def wod_164_dir() -> Path:
     return Path(env) if env else Path(sys.prefix) / "wod-1.6.4"
 
 
-def _check_backend(config: str) -> dict[str, str]:
-    """Environment of the worker; BackendUnavailable saying how to install what is missing."""
+ORACLE_ENV = "MPS_OPT_ORACLE_PYTHON"
+_REQUIREMENTS = Path(__file__).resolve().parent / "oracle-requirements.txt"
+
+
+def oracle_python() -> Path | None:
+    """The Python that runs the official code (see the module doc); None if there is none."""
     import importlib.util
 
+    env = os.environ.get(ORACLE_ENV)
+    if env:
+        return Path(env)
+    own = Path(sys.prefix) / "oracle" / "bin" / "python"
+    if own.exists():
+        return own
+    if importlib.util.find_spec("tensorflow") is not None:
+        return Path(sys.executable)
+    return None
+
+
+def _check_backend(config: str) -> tuple[Path, dict[str, str]]:
+    """(oracle Python, worker environment); BackendUnavailable saying how to install what
+    is missing."""
     env = dict(os.environ)
     env.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    if importlib.util.find_spec("tensorflow") is None:
+    python = oracle_python()
+    if python is None or not python.exists():
+        where = f"{ORACLE_ENV}={python}" if python is not None else f"{sys.prefix}/oracle"
         raise BackendUnavailable(
-            "official metrics need TensorFlow: pip install 'mps-opt[official]' "
-            "(tensorflow-cpu 2.18, tensorflow-probability 0.25, tf-keras 2.18)")
+            f"official metrics need TensorFlow in the oracle environment ({where} is "
+            "missing): run ./setup.sh, or make a venv with pip install -r "
+            f"{_REQUIREMENTS} and pip install --no-deps waymo-open-dataset-tf-2-12-0==1.6.7, "
+            f"and set {ORACLE_ENV} to its python")
     if config == "2024":
         target = wod_164_dir()
         if not (target / "waymo_open_dataset" / "wdl_limited").is_dir():
@@ -66,11 +92,8 @@ def _check_backend(config: str) -> dict[str, str]:
                 + _INSTALL_164.format(python=sys.executable, target=target))
         env["PYTHONPATH"] = os.pathsep.join(
             [str(target)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
-    elif importlib.util.find_spec("waymo_open_dataset") is None:
-        raise BackendUnavailable(
-            "official metrics need the waymo-open-dataset package: pip install --no-deps "
-            "waymo-open-dataset-tf-2-12-0==1.6.7")
-    return env
+    # A missing 1.6.7 package in the oracle is reported by the worker (exit code 3).
+    return python, env
 
 
 def _as_protos(scenario, rollouts):
@@ -107,7 +130,7 @@ def evaluate_official(scenario, rollouts, config: OfficialConfig = "2024",
     """
     if config not in _CONFIG_FILES:
         raise BackendUnavailable(f"unknown official config {config!r}; choose one of {CONFIGS}")
-    env = _check_backend(config)
+    python, env = _check_backend(config)
     _validate(scenario, rollouts)
     scenario_proto, rollouts_proto = _as_protos(scenario, rollouts)
     with tempfile.TemporaryDirectory(prefix="mps_opt_official_") as tmp:
@@ -116,7 +139,7 @@ def evaluate_official(scenario, rollouts, config: OfficialConfig = "2024",
         r_path.write_bytes(rollouts_proto.SerializeToString())
         try:
             proc = subprocess.run(
-                [sys.executable, str(_WORKER), _CONFIG_FILES[config], str(s_path), str(r_path)],
+                [str(python), str(_WORKER), _CONFIG_FILES[config], str(s_path), str(r_path)],
                 env=env, cwd=tmp, capture_output=True, text=True, timeout=timeout_s)
         except subprocess.TimeoutExpired:
             raise OfficialMetricsFailed(f"official metrics ({config}) took over {timeout_s} s") from None

@@ -176,7 +176,8 @@ def test_box_points_geometry(x, y, h, L, W):
                                rtol=1e-9)
     fwd = np.array([np.cos(h), np.sin(h)])
     assert (p[1] - p[0]) @ fwd > 0  # front is ahead
-    assert np.cross(fwd, p[2] - p[0]) > 0  # left is to the left
+    left = p[2] - p[0]
+    assert fwd[0] * left[1] - fwd[1] * left[0] > 0  # left is to the left (2-D cross product)
 
 
 @settings(max_examples=60, deadline=None)

@@ -32,8 +32,7 @@ CASES = [("drift", "2024_pip167"), ("drift", "2025"), ("cv", "2024_pip167"), ("c
 
 @pytest.mark.parametrize("kind,config", CASES)
 def test_fast_equals_installed_official(kind, config):
-    oracle = pytest.importorskip("mps_opt.official")
-    pytest.importorskip("tensorflow")
+    oracle = pytest.importorskip("mps_opt.official")  # TensorFlow runs in the oracle's Python
     from mps_opt.data import load_scenario
     from mps_opt.data.womd import iter_scenario_protos
 

@@ -7,6 +7,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -57,13 +58,36 @@ def test_missing_164_install_says_how_to_install(s1, monkeypatch, tmp_path):
         evaluate_official(s1, rollouts, "2024")
 
 
-def test_missing_tensorflow(s1, monkeypatch):
+def test_missing_oracle_environment(s1, monkeypatch, tmp_path):
     _, rollouts = _reference(TESTS_DATA / "reference", "s1_official_cv")
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "tensorflow" else real(name, *a))
-    with pytest.raises(BackendUnavailable, match="TensorFlow"):
+    monkeypatch.setenv("MPS_OPT_ORACLE_PYTHON", str(tmp_path / "nowhere" / "python"))
+    with pytest.raises(BackendUnavailable, match=r"TensorFlow in the oracle environment .*"
+                                                  r"nowhere.*setup\.sh"):
         evaluate_official(s1, rollouts, "2025")
+
+
+def test_oracle_without_tensorflow_says_so(s1, monkeypatch, tmp_path):
+    # A Python that cannot import tensorflow: the worker exits 3 at once, and the error
+    # names that Python and how to make the oracle environment.
+    fake = tmp_path / "python"
+    fake.write_text(f"#!/bin/sh\nexec {sys.executable} -I -S \"$@\"\n")
+    fake.chmod(0o755)
+    _, rollouts = _reference(TESTS_DATA / "reference", "s1_official_cv")
+    monkeypatch.setenv("MPS_OPT_ORACLE_PYTHON", str(fake))
+    with pytest.raises(BackendUnavailable, match=r"tensorflow is not installed .*setup\.sh"):
+        evaluate_official(s1, rollouts, "2025")
+
+
+def test_core_runs_numpy2_and_the_oracle_its_own_python():
+    import numpy as np
+
+    from mps_opt.official import oracle_python
+
+    python = oracle_python()
+    if python is None or Path(python) == Path(sys.executable):
+        pytest.skip("no separate oracle environment here (TensorFlow runs in this Python)")
+    assert int(np.__version__.split(".")[0]) >= 2, np.__version__
+    assert "tensorflow" not in sys.modules  # nothing here imported it
 
 
 def test_bad_rollouts_fail_fast(s1):
