@@ -71,10 +71,11 @@ class SimConfig(_Strict):
         return self
 
 
-# The default run: per-agent selection on the pairwise factor graph over IDM proposals,
-# the combination that scored best on the tuning split of the shared real scenes
-# (RESULTS.md); ``--formulation two_step --proposal lane_graph`` is the paper's inference.
-DEFAULT_FORMULATION = "factorized"
+# The default run: the paper's two_step inference over interaction-aware IDM proposals,
+# better than two_step + lane_graph on the tuning split, the held-out split and the
+# ScenarioNet scenes (RESULTS.md, "Interaction"); ``--proposal lane_graph`` is the paper's
+# own setting, ``--formulation factorized`` the per-agent selection.
+DEFAULT_FORMULATION = "two_step"
 DEFAULT_PROPOSAL = "idm"
 
 
