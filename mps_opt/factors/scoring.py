@@ -224,29 +224,11 @@ def collision_energy_reference(xy: np.ndarray, heading: np.ndarray, length, widt
     length = np.asarray(length, dtype=np.float64)
     width = np.asarray(width, dtype=np.float64)
     sl, sw = params.sigmas(length, width)
-    reach = params.reach(length, width)
-    half_diag = 0.5 * np.hypot(length, width)
-    # an unordered pair matters if either direction can reach the other's box
-    thr = np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
     c2 = np.float32(params.cutoff ** 2)
-    # stage 1: per (k, pair, t) bounding boxes of the J candidates -> candidate tuples,
-    # ordered (k, pair, t) so that later gathers walk memory along t
-    lo = xy.min(1)  # [K, N, F, 2]
-    hi = xy.max(1)
-    iu, ju = np.triu_indices(N, 1)
-    pres = np.ones((K, N), bool) if present is None else np.asarray(present, bool)
-    pair_ok = pres[:, iu] & pres[:, ju]  # [K, P]
-    thr_p = (thr[iu, ju] ** 2).astype(lo.dtype)[None, :, None]
-    near = np.zeros((K, len(iu), F), bool)
-    for k in range(K):  # per rollout: temporaries stay small
-        gap = np.maximum(lo[k, ju] - hi[k, iu], lo[k, iu] - hi[k, ju])
-        np.maximum(gap, 0, out=gap)
-        near[k] = np.einsum("ptc,ptc->pt", gap, gap) < thr_p[0]
-    near &= pair_ok[:, :, None]
-    kk, pp, tt = np.nonzero(near)
-    if len(kk) == 0:
+    rows = _near_rows(np.asarray(xy), length, width, params, present)
+    if rows is None:
         return out.reshape(K, J, N)
-    ii, mm = iu[pp], ju[pp]
+    kk, ii, mm, tt, thr = rows
     # positions as complex64 (x + iy): one gather fetches both coordinates
     z = np.ascontiguousarray(xy, dtype=np.float32).view(np.complex64).reshape(-1)
     hf = np.ascontiguousarray(heading, dtype=np.float32).reshape(-1)

@@ -10,16 +10,22 @@ from mps_opt.factors.scoring import collision_energy, collision_energy_reference
 from mps_opt.formulations.registry import load_formulation
 
 
-def test_compiled_collision_energy_equals_reference(real_history):
+def _smoothed_candidates(history, seed):
+    """(two_step formulation, batch, states, headings) of 20 lane-graph candidates."""
     from mps_opt.proposals.registry import build_proposal
 
-    proposals = build_proposal("lane_graph").propose(real_history, 80, 20, np.random.default_rng(0))
+    proposals = build_proposal("lane_graph").propose(history, 80, 20, np.random.default_rng(seed))
     f = load_formulation("two_step")
-    batch = prepare(real_history, proposals, 0.1)
+    batch = prepare(history, proposals, 0.1)
     states = np.asarray(f.smooth(batch).solution)
     K, J, N, F = batch.shape
     h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
                                0.5).astype(np.float32)
+    return f, batch, states, h
+
+
+def test_compiled_collision_energy_equals_reference(real_history):
+    f, batch, states, h = _smoothed_candidates(real_history, 0)
     present = batch.present.copy()
     present[0, 3] = False  # an absent agent takes no part
     args = (states[..., :2], h, batch.length, batch.width, f.scorer.fields, present)
@@ -33,15 +39,8 @@ def test_compiled_collision_energy_equals_reference(real_history):
 def test_compiled_obstacle_energy_equals_reference(real_history, real_scenario):
     from mps_opt.factors.graph import edge_index
     from mps_opt.factors.scoring import obstacle_energy, obstacle_energy_reference
-    from mps_opt.proposals.registry import build_proposal
 
-    proposals = build_proposal("lane_graph").propose(real_history, 80, 20, np.random.default_rng(2))
-    f = load_formulation("two_step")
-    batch = prepare(real_history, proposals, 0.1)
-    states = np.asarray(f.smooth(batch).solution)
-    K, J, N, F = batch.shape
-    h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
-                               0.5).astype(np.float32)
+    f, batch, states, h = _smoothed_candidates(real_history, 2)
     index = edge_index(real_scenario, batch.origin, f.scorer.edges, 10.0)
     args = (states[..., :2], h, batch.length, batch.width, index, f.scorer.fields, batch.present)
     ref = obstacle_energy_reference(*args)
