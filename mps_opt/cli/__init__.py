@@ -27,8 +27,16 @@ def _register(subparsers, names) -> None:
         importlib.import_module(f"mps_opt.cli.{name}").register(subparsers)
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """Usage errors as one line (exit 2), like every other bad input; subcommand
+    parsers inherit the class."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _OneLineParser(
         prog="mps-opt",
         description="Model Predictive Simulation: proposals, refinement, WOSAC metrics.",
     )

@@ -252,3 +252,13 @@ def test_a_json_and_a_tfrecord_with_one_scenario_id_are_refused(capsys, tmp_path
     code, _, err = run(capsys, "simulate", REAL, twin, *SMALL, "--out", tmp_path / "run")
     one_line(code, err, str(twin), str(REAL), "637f20cafde22ff8")
     assert not (tmp_path / "run").exists()
+
+
+def test_usage_errors_are_one_line(capsys):
+    from mps_opt.cli import main
+
+    for argv in (["simulate", "--workers", "0", "--out", "x"], ["bench", "simulate", "--rollouts", "x"],
+                 ["evaluate"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "error:" in err and "usage" not in err, err
