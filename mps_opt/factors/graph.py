@@ -189,6 +189,13 @@ class Scorer:
     threads: int = 2
     seconds: dict = field(default_factory=dict)
 
+    def road_index(self, batch: CandidateBatch, scenario) -> RoadEdgeIndex:
+        """The scenario's road-edge index in the batch's frame, searched as far as the
+        largest agent's field reaches (cached per scenario)."""
+        radius = self.fields.cutoff * max(self.fields.length_scale, self.fields.width_scale) \
+            * 0.5 * float(max(batch.length.max(), batch.width.max())) + 1.0
+        return edge_index(scenario, batch.origin, self.edges, radius)
+
     def headings(self, states: np.ndarray, batch: CandidateBatch) -> np.ndarray:
         """[K, J, N, F] headings from the velocity direction, held when slow."""
         K, J, N, F = batch.shape
@@ -229,9 +236,7 @@ class Scorer:
                 h[k0:k0 + step] = self.headings(states[k0:k0 + step], _rows(batch, k0, step))
             cs = (np.cos(h), np.sin(h))
             xy = states[..., :2]
-            radius = self.fields.cutoff * max(self.fields.length_scale, self.fields.width_scale) \
-                * 0.5 * float(max(batch.length.max(), batch.width.max())) + 1.0
-            index = edge_index(scenario, batch.origin, self.edges, radius)
+            index = self.road_index(batch, scenario)
             t1 = time.perf_counter()
             jobs = {
                 "obstacle": lambda: w.obstacle * obstacle_energy(

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mps_opt.factors.fields import FieldParams
+from mps_opt.factors.scoring import pair_thresholds
 
 
 @dataclass(frozen=True)
@@ -45,16 +46,6 @@ class PairTables:
     @property
     def num_edges(self) -> int:
         return len(self.rollout)
-
-
-def pair_thresholds(length, width, params: FieldParams) -> np.ndarray:
-    """[N, N] centre distance (m) beyond which a pair has no f_C energy in either
-    direction: the larger of ``reach_i + half-diagonal_m`` and its mirror."""
-    length = np.asarray(length, dtype=np.float64)
-    width = np.asarray(width, dtype=np.float64)
-    reach = params.reach(length, width)
-    half_diag = 0.5 * np.hypot(length, width)
-    return np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
 
 
 def pair_tables(xy: np.ndarray, heading: np.ndarray, valid: np.ndarray, length, width,

@@ -151,16 +151,22 @@ def box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
     return best
 
 
-def _near_rows(xy, length, width, params: FieldParams, present):
-    """Stage 1 of f_C: the (k, pair, t) rows where the bounding boxes of the J candidates
-    of the pair's agents come within reach. (kk, ii, mm, tt, thr [N, N]) or None."""
-    K, J, N, F, _ = xy.shape
+def pair_thresholds(length, width, params: FieldParams) -> np.ndarray:
+    """[N, N] centre distance (m) beyond which a pair has no f_C energy in either
+    direction: the larger of ``reach_i + half-diagonal_m`` and its mirror (an unordered
+    pair matters if either direction can reach the other's box)."""
     length = np.asarray(length, dtype=np.float64)
     width = np.asarray(width, dtype=np.float64)
     reach = params.reach(length, width)
     half_diag = 0.5 * np.hypot(length, width)
-    # an unordered pair matters if either direction can reach the other's box
-    thr = np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
+    return np.maximum(reach[:, None] + half_diag[None, :], reach[None, :] + half_diag[:, None])
+
+
+def _near_rows(xy, length, width, params: FieldParams, present):
+    """Stage 1 of f_C: the (k, pair, t) rows where the bounding boxes of the J candidates
+    of the pair's agents come within reach. (kk, ii, mm, tt, thr [N, N]) or None."""
+    K, J, N, F, _ = xy.shape
+    thr = pair_thresholds(length, width, params)
     lo = xy.min(1)  # [K, N, F, 2]
     hi = xy.max(1)
     iu, ju = np.triu_indices(N, 1)

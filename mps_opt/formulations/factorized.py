@@ -40,10 +40,10 @@ import numpy as np
 from pydantic import Field
 
 from mps_opt.factors.fields import headings_from_velocity
-from mps_opt.factors.graph import FACTOR_TYPES, CandidateBatch, edge_index, prepare
+from mps_opt.factors.graph import FACTOR_TYPES, CandidateBatch, prepare
 from mps_opt.factors.pairwise import pair_tables
 from mps_opt.factors.scoring import obstacle_energy
-from mps_opt.factors.smooth import smoothing_energies
+from mps_opt.factors.smooth import SMOOTH_FACTORS, smoothing_energies
 from mps_opt.formulations.base import FormulationConfig, Refinement
 from mps_opt.formulations.discrete_mrf import (BIG, PairwiseMRF, colouring, gibbs, icm,
                                                min_sum_bp)
@@ -52,9 +52,6 @@ from mps_opt.formulations.two_step import (TwoStep, empty_refinement, frame_to_w
 from mps_opt.problems import ProblemClass, SolveStatus
 from mps_opt.proposals.base import ProposalSet
 from mps_opt.scene import SceneHistory
-
-_SMOOTH = ("motion", "goal", "linear_motion", "velocity_change")
-
 
 class FactorizedConfig(FormulationConfig):
     name: str = "factorized"
@@ -192,9 +189,7 @@ class Factorized(TwoStep):
         h0 = np.broadcast_to(batch.heading0[:, None], (K, M, N))
         h = headings_from_velocity(su[..., 2:], h0, scorer.fields.min_speed).astype(np.float32)
         xy = su[..., :2]
-        radius = scorer.fields.cutoff * max(scorer.fields.length_scale, scorer.fields.width_scale) \
-            * 0.5 * float(max(batch.length.max(), batch.width.max())) + 1.0
-        index = edge_index(scenario, batch.origin, scorer.edges, radius)
+        index = scorer.road_index(batch, scenario)
         secs = {}
 
         def timed(name, job):
@@ -221,7 +216,7 @@ class Factorized(TwoStep):
         sm = smoothing_energies(su, _gather(batch.anchors, rep), _gather(batch.goals, rep),
                                 cur, scorer.weights.smoothing)
         secs["smooth_energy"] = time.perf_counter() - s
-        parts = {k: np.asarray(sm[k], np.float64) for k in _SMOOTH}
+        parts = {k: np.asarray(sm[k], np.float64) for k in SMOOTH_FACTORS}
         parts["obstacle"] = np.asarray(out["obstacle"], np.float64)
         return parts, out["pairs"], secs
 
