@@ -10,7 +10,7 @@
 # every scene of a 2-core machine: they are in ablation_extra.yaml (the small scenes).
 # One worker on a 2-core machine: about 4.5 hours (scp 78 min, nlp 169 min; RESULTS.md).
 # Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
-# every 10 steps (1 Hz). ${shared} is $MPS_OPT_SHARED or ../shared beside the repository.
+# every 10 steps (1 Hz). ${shared} is --shared DIR or $MPS_OPT_SHARED.
 # To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
 name: ablation
 scenarios:

@@ -1,8 +1,7 @@
 """``mps-opt bench proposals [--json] [PATH ...] [--samples 60]``: open-loop proposal scores.
 
-For every scenario (default: the bundled one plus the shared real TFRecords,
-``$MPS_OPT_SHARED/data/womd/tfrecord`` or ``../shared`` beside the repository, when
-present; duplicates by scenario id are scored once) and every proposal model: one
+For every scenario (default: the bundled one plus the real TFRecords in
+``$MPS_OPT_SHARED/data/womd/tfrecord`` when that variable is set; duplicates by scenario id are scored once) and every proposal model: one
 ``propose`` call from "now" over 8 s (80 steps), scored by
 :func:`mps_opt.proposals.evaluation.open_loop_metrics`: minADE / minFDE (m) over the J
 samples per evaluated agent (SDC + tracks_to_predict; valid logged steps only), the
@@ -23,8 +22,9 @@ DEFAULT_PROPOSALS = ("constant_velocity", "lane_graph", "idm", "learned")
 
 def shared_tfrecord_dir() -> Path | None:
     env = os.environ.get("MPS_OPT_SHARED")
-    root = Path(env) if env else Path(__file__).resolve().parents[2] / ".." / "shared"
-    d = root / "data" / "womd" / "tfrecord"
+    if not env:
+        return None
+    d = Path(env) / "data" / "womd" / "tfrecord"
     return d if d.is_dir() else None
 
 

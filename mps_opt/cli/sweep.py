@@ -30,8 +30,7 @@ def register(sub) -> None:
                                             "(default: the grid's, else 2024)")
     p.add_argument("--cells", nargs="+", metavar="NAME", help="run only these cells")
     p.add_argument("--shared", metavar="DIR",
-                   help="what ${shared} means in the grid (default: $MPS_OPT_SHARED or "
-                        "../shared beside the repository)")
+                   help="what ${shared} means in the grid (default: $MPS_OPT_SHARED)")
     p.add_argument("--no-resume", action="store_true",
                    help="recompute simulations and metrics that already exist")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")

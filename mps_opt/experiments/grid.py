@@ -4,7 +4,7 @@ Format (every key optional except that some cell must result)::
 
     name: ablation                    # used in titles
     scenarios:                        # files or directories; relative to this YAML's folder
-      - ${shared}/data/womd/tfrecord  # ${shared}: $MPS_OPT_SHARED, else ../shared of the repo
+      - ${shared}/data/womd/tfrecord  # ${shared}: --shared DIR or $MPS_OPT_SHARED
       - ../tests/data/637f20cafde22ff8.tfrecord
     metrics_config: "2024"            # 2024 | 2024_pip167 | 2025
     base:                             # a run config dict (sections as resolve_run_config takes)
@@ -44,14 +44,11 @@ _AXES = ("formulation", "solver", "proposal")
 _SECTIONS = ("sim", "proposal", "formulation", "solver", "submission")
 
 
-def default_shared() -> Path:
-    """Where ``${shared}`` points: $MPS_OPT_SHARED, else ``../shared`` beside the repo."""
+def default_shared() -> Path | None:
+    """Where ``${shared}`` points when ``--shared`` is not given: $MPS_OPT_SHARED, or
+    None (a grid that uses ``${shared}`` is then refused, naming the file)."""
     env = os.environ.get("MPS_OPT_SHARED")
-    if env:
-        return Path(env)
-    from mps_opt.presets import REPO_ROOT
-
-    return (REPO_ROOT / ".." / "shared").resolve()
+    return Path(env) if env else None
 
 
 class _Strict(BaseModel):
@@ -164,10 +161,13 @@ def _expand_block(block: dict[str, list[Any]], where: str) -> list[Cell]:
     return cells
 
 
-def _substitute(text: str, shared: Path, where: str) -> str:
+def _substitute(text: str, shared: Path | None, where: str) -> str:
     def sub(m: re.Match) -> str:
         if m.group(1) != "shared":
             raise ConfigError(f"{where}: unknown variable ${{{m.group(1)}}}; known: ${{shared}}")
+        if shared is None:
+            raise ConfigError(f"{where}: ${{shared}} is not set: pass --shared DIR or set "
+                              f"MPS_OPT_SHARED to the folder that holds the scenario data")
         return str(shared)
 
     return re.sub(r"\$\{([^}]*)\}", sub, text)

@@ -81,11 +81,21 @@ def test_missing_and_broken_files(tmp_path):
         load_grid(_write(tmp_path, "cells: [a: b: c"))
 
 
+def test_shared_variable_must_be_set(monkeypatch):
+    monkeypatch.delenv("MPS_OPT_SHARED", raising=False)
+    with pytest.raises(ConfigError, match=r"ablation.yaml: key 'scenarios.0': \$\{shared\} is "
+                                          r"not set: pass --shared DIR or set MPS_OPT_SHARED"):
+        load_grid(REPO / "experiments" / "ablation.yaml")
+    monkeypatch.setenv("MPS_OPT_SHARED", "/elsewhere")
+    g = load_grid(REPO / "experiments" / "ablation.yaml")
+    assert str(g.scenarios[0]).startswith("/elsewhere/")
+
+
 def test_bundled_grids_parse():
     smoke = load_grid(REPO / "experiments" / "smoke.yaml")
     assert len(smoke.cells) == 2 and all(p.exists() for p in smoke.scenarios)
-    ablation = load_grid(REPO / "experiments" / "ablation.yaml")
-    extra = load_grid(REPO / "experiments" / "ablation_extra.yaml")
+    ablation = load_grid(REPO / "experiments" / "ablation.yaml", shared="/data")
+    extra = load_grid(REPO / "experiments" / "ablation_extra.yaml", shared="/data")
     # between them, the two grids cover every formulation and every proposal model
     grids = (ablation, extra)
     assert {c.formulation for g in grids for c in g.cells} == {

@@ -1,32 +1,40 @@
 """YAML presets for formulations and solvers, validated into typed configs.
 
-``formulations/<name>.yaml`` and ``solvers/<name>.yaml`` live at the repository root.
-Each holds a ``name:`` matching its registry name (which picks the config model); a
-formulation preset also names its default ``solver:``. Overrides are dotted keys
+The presets are package data: ``mps_opt/presets/formulations/<name>.yaml`` and
+``mps_opt/presets/solvers/<name>.yaml``, read through :mod:`importlib.resources`, so an
+installed wheel runs from any directory (the repository's top-level ``formulations/`` and
+``solvers/`` are links to these folders). Each holds a ``name:`` matching its registry
+name (which picks the config model) and only the settings that differ from that model's
+defaults: the shared factor weights and field settings are defined once, in
+:class:`mps_opt.formulations.base.FormulationConfig`. A formulation preset also names
+its default ``solver:``. Overrides are dotted keys
 (``{"weights.collision": 2.0}``); string values are parsed as YAML scalars so CLI
 ``key=value`` pairs work. Every problem is a :class:`ConfigError` naming the file and key.
 """
 
 from __future__ import annotations
 
+import os
+from importlib.resources import files
+from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ValidationError
 
-import mps_opt
 from mps_opt.errors import BackendUnavailable, ConfigError
 
 Kind = Literal["formulation", "solver"]
-REPO_ROOT = Path(mps_opt.__file__).resolve().parents[1]
-PRESET_DIRS: dict[str, Path] = {"formulation": REPO_ROOT / "formulations",
-                                "solver": REPO_ROOT / "solvers"}
+PRESET_DIRS: dict[str, Traversable] = {"formulation": files(__name__) / "formulations",
+                                       "solver": files(__name__) / "solvers"}
 
 
 def preset_names(kind: Kind) -> list[str]:
     d = PRESET_DIRS[_kind(kind)]
-    return sorted(p.stem for p in d.glob("*.yaml")) if d.is_dir() else []
+    if not d.is_dir():
+        return []
+    return sorted(p.name[:-5] for p in d.iterdir() if p.name.endswith(".yaml"))
 
 
 def _kind(kind: str) -> str:
@@ -35,8 +43,8 @@ def _kind(kind: str) -> str:
     return kind
 
 
-def preset_path(kind: Kind, name_or_path: str) -> Path:
-    """The YAML file of a preset name, or the given path to a YAML file."""
+def preset_path(kind: Kind, name_or_path: str) -> Path | Traversable:
+    """The YAML file of a preset name (package data), or the given path to a YAML file."""
     s = str(name_or_path)
     p = Path(s)
     if p.suffix in (".yaml", ".yml") or "/" in s or "\\" in s:
@@ -100,7 +108,8 @@ def read_yaml_file(path: str | Path, what: str) -> Any:
     """The parsed YAML of a config file; ConfigError naming the file when it is missing
     (``no such {what}``) or not valid YAML."""
     try:
-        return yaml.safe_load(Path(path).read_text())
+        return yaml.safe_load(
+            (Path(path) if isinstance(path, (str, os.PathLike)) else path).read_text())
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such {what}") from None
     except IsADirectoryError:
