@@ -18,6 +18,10 @@ import numpy as np
 from mps_opt.data.types import Scenario
 
 
+# The simulation step (s): the 10 Hz of the Waymo Open Motion Dataset logs and of the
+# challenge's rollouts. The loop and every formulation use this one value.
+STEP_SECONDS = 0.1
+
 @dataclass(frozen=True)
 class SceneHistory:
     """Past states of the N simulated agents in K rollouts.
@@ -46,7 +50,7 @@ class SceneHistory:
     width: np.ndarray
     height: np.ndarray
     agent_type: np.ndarray
-    dt: float = 0.1
+    dt: float = STEP_SECONDS
 
     @property
     def num_rollouts(self) -> int:
@@ -70,7 +74,7 @@ class SceneHistory:
 
 
 def initial_history(scenario: Scenario, agent_index: np.ndarray, num_rollouts: int,
-                    dt: float = 0.1) -> SceneHistory:
+                    dt: float = STEP_SECONDS) -> SceneHistory:
     """The logged history up to the current step, repeated for every rollout.
 
     Invalid logged steps are zero with ``valid`` False; the current step is valid for

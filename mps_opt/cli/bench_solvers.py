@@ -153,7 +153,7 @@ def two_step_rows(K: int = 32, J: int = 60, F: int = 80, solvers=("closed_form",
     scenario (all its sim agents) with constant-velocity-like anchors, per solver."""
     from mps_opt.data.agents import sim_agent_indices
     from mps_opt.data.loading import load_scenario
-    from mps_opt.formulations import load_formulation
+    from mps_opt.build import load_formulation
     from mps_opt.proposals.base import ProposalSet
     from mps_opt.scene import initial_history
 

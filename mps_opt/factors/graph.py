@@ -31,13 +31,16 @@ FACTOR_TYPES = ("motion", "goal", "linear_motion", "velocity_change", "obstacle"
 
 @dataclass(frozen=True)
 class FactorWeights:
-    motion: float = 1.0
-    goal: float = 1.0
-    linear_motion: float = 1.0
-    velocity_change: float = 2.0
-    obstacle: float = 1.0
-    collision: float = 1.0
-    dt: float = 0.1
+    """The factor weights of one formulation (built from its config: ``from_config``)
+    and the step length dt (s)."""
+
+    motion: float
+    goal: float
+    linear_motion: float
+    velocity_change: float
+    obstacle: float
+    collision: float
+    dt: float
 
     @property
     def smoothing(self) -> SmoothingWeights:
@@ -52,9 +55,11 @@ class FactorWeights:
 
 @dataclass(frozen=True)
 class EdgeSettings:
-    spacing: float = 0.5
-    neighbors: int = 8
-    cell: float = 1.0
+    """Road-edge sampling of f_O (built from a FieldConfig: ``from_config``)."""
+
+    spacing: float
+    neighbors: int
+    cell: float
 
     @classmethod
     def from_config(cls, f) -> "EdgeSettings":
@@ -183,9 +188,9 @@ def edge_index(scenario, origin: np.ndarray, settings: EdgeSettings,
 class Scorer:
     """Evaluates every factor of candidates of one scenario (see module docstring)."""
 
-    weights: FactorWeights = FactorWeights()
-    fields: FieldParams = FieldParams()
-    edges: EdgeSettings = EdgeSettings()
+    weights: FactorWeights
+    fields: FieldParams
+    edges: EdgeSettings
     threads: int = 2
     seconds: dict = field(default_factory=dict)
 

@@ -1,4 +1,7 @@
-"""Formulations: how the factor graph of one MPS call becomes problems, and selection."""
+"""Formulations: how the factor graph of one MPS call becomes problems, and selection.
+
+Build one from presets with :func:`mps_opt.build.load_formulation`.
+"""
 
 from mps_opt.formulations.base import (
     FACTOR_TYPES,
@@ -7,13 +10,9 @@ from mps_opt.formulations.base import (
     Formulation,
     FormulationConfig,
     Refinement,
+    SolverSlot,
 )
-from mps_opt.formulations.registry import (
-    all_formulations,
-    build_formulation,
-    load_formulation,
-)
+from mps_opt.formulations.registry import all_formulations
 
 __all__ = ["FACTOR_TYPES", "FactorWeightsConfig", "FieldConfig", "Formulation",
-           "FormulationConfig", "Refinement", "all_formulations", "build_formulation",
-           "load_formulation"]
+           "FormulationConfig", "Refinement", "SolverSlot", "all_formulations"]

@@ -24,16 +24,18 @@ from mps_opt.formulations.selection import softmin_draw
 from mps_opt.formulations.two_step import (TwoStep, TwoStepConfig, empty_refinement,
                                            selected_world, unusable_candidates)
 from mps_opt.problems import SolveStatus
+from mps_opt.scene import STEP_SECONDS
 
 TYPE_NAMES = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN,
               "cyclist": ObjectType.CYCLIST, "other": ObjectType.OTHER}
 
 
-def two_step_for(config, smoother_config) -> TwoStep:
-    """A two_step formulation with the factor settings of ``config``."""
-    shared = {k: getattr(config, k) for k in ("dt", "temperature", "weights", "field")}
-    return TwoStep(TwoStepConfig(name="two_step", solver=smoother_config.name, **shared),
-                   smoother_config)
+def two_step_for(config, smoother) -> TwoStep:
+    """A two_step formulation with the factor settings of ``config``, smoothing with the
+    constructed least-squares backend ``smoother``."""
+    shared = {k: getattr(config, k) for k in ("temperature", "weights", "field")}
+    return TwoStep(TwoStepConfig(name="two_step", solver=smoother.config.name, **shared),
+                   smoother)
 
 
 def road_setup(batch: CandidateBatch, history, agent_types, margin: float, radius: float,
@@ -88,7 +90,7 @@ def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refineme
         rng.random(K)
         return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
     two = formulation.two_step
-    batch = prepare(history, proposals, cfg.dt)
+    batch = prepare(history, proposals, STEP_SECONDS)
     res = two.smooth(batch)
     states = np.array(res.solution, dtype=np.float64)
     if not np.isfinite(states).all():
@@ -133,7 +135,7 @@ def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refineme
     chosen, _ = softmin_draw(E, cfg.temperature, rng)
     traj = selected_world(refined.astype(np.float32), chosen, batch)
     t3 = time.perf_counter()
-    formulation.last_info = infos
     return Refinement(traj, chosen, E, fe, dict(counts), batch.fallbacks + fallbacks,
                       {"two_step": t1 - t0, "joint": t2 - t1, "select": t3 - t2},
-                      int(max(iterations)) if iterations else 0)
+                      int(max(iterations)) if iterations else 0,
+                      {"candidates": infos})

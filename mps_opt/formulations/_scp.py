@@ -42,36 +42,37 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from pydantic import Field
+
 from mps_opt.factors.fields import headings_from_velocity
 from mps_opt.formulations._boxes import half_extent, separation
+from mps_opt.formulations.base import _Strict
 from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
 from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
 
 
-_DEBUG = False
+class SCPSettings(_Strict):
+    """The knobs of the SCP algorithm (the ``scp`` preset sets them; see the module
+    docstring for their meaning). Distances in m, times in s."""
 
-
-@dataclass(frozen=True)
-class SCPSettings:
-    collision_margin: float = 0.1
-    road_margin: float = 0.2
-    penalty: float = 100.0
-    trust_radius: float = 2.0
-    trust_min: float = 0.02
-    trust_max: float = 3.0
-    max_iterations: int = 15
-    time_limit: float = 5.0
-    accept_ratio: float = 0.1
-    tolerance: float = 1e-2  # stop when the predicted decrease < tolerance * (1 + merit)
-    min_speed: float = 0.5
-    slack_quadratic: float = 1e-2
-    heading_rounds: int = 3
-    separation_per_step: float = 0.05  # m/step for pairs overlapping now
-    pair_reach: float = 1.0  # pairs within margin + pair_reach * radius get a row
-    disc_speed: float = 2.0  # m/s: slower agent-steps are checked as discs
-    road_cap: float = 3.0  # m: deeper off-road is not pulled back (a far off-road
-    # proposal is more likely a car park than a road-keeping error)
-    qp_threads: int = 1  # component QPs of an iteration solved concurrently
+    collision_margin: float = Field(0.1, ge=0)  # m between boxes
+    road_margin: float = Field(0.2, ge=0)  # m between a box and a road edge
+    penalty: float = Field(100.0, gt=0)  # merit per metre of violation per step
+    trust_radius: float = Field(2.0, gt=0)  # m, initial
+    trust_min: float = Field(0.02, gt=0)
+    trust_max: float = Field(3.0, gt=0)
+    max_iterations: int = Field(15, ge=1)  # QPs per candidate
+    time_limit: float = Field(10.0, gt=0)  # s per candidate
+    accept_ratio: float = Field(0.1, gt=0, lt=1)
+    tolerance: float = Field(1e-2, gt=0)  # stop: predicted decrease < tol * (1 + merit)
+    slack_quadratic: float = Field(1e-2, ge=0)  # slack cost's quadratic part (keeps the QP strictly convex)
+    heading_rounds: int = Field(3, ge=1)  # SCP rounds with box headings refreshed
+    separation_per_step: float = Field(0.05, ge=0)  # m/step for pairs overlapping now
+    pair_reach: float = Field(1.0, ge=0)  # pairs within margin + pair_reach * radius get a row
+    disc_speed: float = Field(2.0, ge=0)  # m/s: slower agent-steps are checked as discs
+    road_cap: float = Field(3.0, gt=0)  # m: deeper off-road is not pulled back (a far
+    # off-road proposal is more likely a car park than a road-keeping error)
+    qp_threads: int = Field(1, ge=1)  # component QPs of an iteration solved concurrently
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,7 @@ class CandidateScene:
     road_need: np.ndarray
     grid: object
     origin: np.ndarray
+    min_speed: float  # m/s: below it a box heading is held (the formulation's field setting)
     overlapping: dict = dataclasses.field(default_factory=dict)  # (i, j) i < j -> sep now
     heading: np.ndarray | None = None  # [N, F] fixed box headings (None: from velocity)
     road: tuple | None = None  # held road half-planes (road_half_planes), set per round
@@ -203,14 +205,12 @@ def _smooth_energy(X, scene, weights):
 
 def merit(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings):
     """(merit, total violation (m)) of states X [N, F, 4]."""
-    H = _headings(X, scene, s.min_speed)
+    H = _headings(X, scene, scene.min_speed)
     i, j, t, sep, _ = _pairs(X, H, scene, s.collision_margin)
     v_pair = np.maximum(_pair_need(i, j, t, scene, s) - sep, 0.0).sum()
     ri, _, _, _, box = _road(X, H, scene)
     v_road = np.clip(scene.road_need[ri] - box, 0.0, s.road_cap).sum()
     v = float(v_pair + v_road)
-    if _DEBUG:
-        print(f"   merit parts: pair {v_pair:.3f} road {v_road:.3f}")
     return _smooth_energy(X, scene, weights) + s.penalty * v, v
 
 
@@ -218,7 +218,7 @@ def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
     """Linearization data at X: pair rows (i, j, t, axis, h_i, h_j) and road rows
     (i, t, normal, point, extent), only those that can be violated within the trust
     region (the separation changes by at most 2 * radius, a box clearance by radius)."""
-    H = _headings(X, scene, s.min_speed)
+    H = _headings(X, scene, scene.min_speed)
     reach = s.collision_margin + s.pair_reach * radius
     pi, pj, pt, psep, paxis = _pairs(X, H, scene, reach)
     need = _pair_need(pi, pj, pt, scene, s)
@@ -356,7 +356,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     f0 = v0 = None
     for _round in range(1 if fixed else max(1, s.heading_rounds)):
         sc = scene if fixed else dataclasses.replace(
-            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, scene.min_speed))
         sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
         f_r, v_r = merit(X, sc, weights, s)
         if f0 is None:
@@ -372,7 +372,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             break
     if not fixed:  # report the merit with the headings the result will be given
         sc = dataclasses.replace(
-            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, scene.min_speed))
         sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
         f, v = merit(X, sc, weights, s)
     if accepted == 0 and not status.ok:
@@ -457,9 +457,6 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
             break
         f_new, v_new = merit(new, scene, weights, s)
         rho = (f - f_new) / predicted
-        if _DEBUG:
-            print(f"scp it {iters} radius {radius:.3f} f {f:.2f} model {model:.2f} "
-                  f"new {f_new:.2f} rho {rho:.3f} viol {v_new:.3f}")
         if rho >= s.accept_ratio:
             step = np.abs(new[active, :, :2] - X[active, :, :2]).max()
             X, f, v = new, f_new, v_new

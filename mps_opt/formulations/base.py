@@ -1,25 +1,47 @@
 """The formulation interface: how the factor graph of one MPS call becomes problems,
 and the refined, selected answer it returns.
 
-The simulator calls ``build_formulation(formulation_config, solver_config)`` once and
-then ``refine(history, proposals, rng)`` at every replan with all K rollouts batched.
+A formulation class declares its config model (``Config``) and the solvers it is built
+with (``solvers``: constructor argument -> :class:`SolverSlot`). The config layer
+(:mod:`mps_opt.build`) resolves the presets, constructs those backends and passes them
+in: ``cls(config, **backends)``. A formulation never reads YAML or looks up a registry.
+The simulator then calls ``refine(history, proposals, rng)`` at every replan with all K
+rollouts batched.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from types import MappingProxyType
+from typing import Any, ClassVar, Mapping, Protocol, runtime_checkable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from mps_opt.factors.fields import FieldParams
 from mps_opt.factors.graph import FACTOR_TYPES
 from mps_opt.problems import ProblemClass, SmoothingWeights
 from mps_opt.proposals.base import ProposalSet
-from mps_opt.scene import SceneHistory
+from mps_opt.scene import STEP_SECONDS, SceneHistory
 
 __all__ = ["FACTOR_TYPES", "FactorWeightsConfig", "FieldConfig", "Formulation",
-           "FormulationConfig", "Refinement"]
+           "FormulationConfig", "Refinement", "SolverSlot"]
+
+
+@dataclass(frozen=True)
+class SolverSlot:
+    """A solver backend a formulation is constructed with.
+
+    field: the formulation config field that names the solver preset (``"solver"``:
+      the run's ``solver`` section when one is given). problem_class: what the backend
+      must solve (checked before any scenario runs). fixed: backend options the
+      formulation relies on (e.g. float64 for an exact comparison), applied over the
+      preset's.
+    """
+
+    field: str
+    problem_class: ProblemClass
+    fixed: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
 
 
 @dataclass(frozen=True)
@@ -36,7 +58,10 @@ class Refinement:
     seconds: stage wall times, e.g. {"smooth": .., "score": .., "select": ..}.
     iterations: solver iterations (max over the call).
     info: formulation diagnostics of this call (JSON-ready: numbers, lists, strings),
-      e.g. the factorized selection's energies per stage and BP convergence.
+      e.g. the factorized selection's energies per stage and BP convergence, scp's and
+      nlp's per refined candidate (``candidates``: iterations, merit or energy, status,
+      fallback), constrained_qp's count of trajectories solved as QPs
+      (``qp_trajectories``). The simulator writes them to run.json (``selection``).
     """
 
     trajectory: np.ndarray
@@ -54,6 +79,7 @@ class Refinement:
 class Formulation(Protocol):
     name: str
     problem_class: ProblemClass
+    solvers: ClassVar[Mapping[str, SolverSlot]]
 
     def refine(self, history: SceneHistory, proposals: ProposalSet,
                rng: np.random.Generator) -> Refinement: ...
@@ -66,12 +92,13 @@ class _Strict(BaseModel):
 
 
 class FactorWeightsConfig(_Strict):
-    """Weights of the factors (paper defaults). Energy = weight * |r|^2."""
+    """Weights of the factors (paper defaults). Energy = weight * |r|^2. The smoothing
+    weights' defaults are those of :class:`mps_opt.problems.SmoothingWeights`."""
 
-    motion: float = Field(1.0, ge=0)
-    goal: float = Field(1.0, ge=0)
-    linear_motion: float = Field(1.0, ge=0)
-    velocity_change: float = Field(2.0, ge=0)
+    motion: float = Field(SmoothingWeights.motion, ge=0)
+    goal: float = Field(SmoothingWeights.goal, ge=0)
+    linear_motion: float = Field(SmoothingWeights.linear_motion, ge=0)
+    velocity_change: float = Field(SmoothingWeights.velocity_change, ge=0)
     obstacle: float = Field(1.0, ge=0)
     collision: float = Field(1.0, ge=0)
 
@@ -89,23 +116,38 @@ class FieldConfig(_Strict):
     obstacle_neighbors: road-edge points evaluated per state (nearest to its grid cell).
     grid_cell: cell size (m) of the road-edge neighbor grid.
     min_speed: below this speed (m/s) the heading is held (not from the velocity).
+    The field defaults are those of :class:`mps_opt.factors.fields.FieldParams`.
     """
 
-    length_scale: float = Field(1.0, gt=0)
-    width_scale: float = Field(1.0, gt=0)
-    cutoff: float = Field(3.0, gt=0)
+    length_scale: float = Field(FieldParams.length_scale, gt=0)
+    width_scale: float = Field(FieldParams.width_scale, gt=0)
+    cutoff: float = Field(FieldParams.cutoff, gt=0)
     road_edge_spacing: float = Field(0.5, gt=0)
     obstacle_neighbors: int = Field(8, ge=1)
     grid_cell: float = Field(1.0, gt=0)
-    min_speed: float = Field(0.5, ge=0)
+    min_speed: float = Field(FieldParams.min_speed, ge=0)
 
 
 class FormulationConfig(_Strict):
-    """Fields every formulation preset has. Subclasses add their own."""
+    """Fields every formulation preset has, with the shared defaults (the paper's factor
+    weights and field settings) that every preset starts from. Subclasses add their own.
+
+    The step length is not a setting: it is the data's, ``mps_opt.scene.STEP_SECONDS``.
+    """
+
+    @model_validator(mode="before")
+    @classmethod
+    def _step_is_fixed(cls, data: Any) -> Any:
+        # config.yaml files written before the step was fixed hold ``dt: 0.1``
+        if isinstance(data, dict) and "dt" in data:
+            if data["dt"] != STEP_SECONDS:
+                raise ValueError(f"dt is not a setting: the step is {STEP_SECONDS} s, the "
+                                 f"10 Hz of the data (got {data['dt']!r})")
+            data = {k: v for k, v in data.items() if k != "dt"}
+        return data
 
     name: str
     solver: str = "closed_form"
-    dt: float = Field(0.1, gt=0)
     temperature: float = Field(1.0, ge=0)  # softmin temperature; 0 -> argmin
     threads: int = Field(2, ge=1)  # threads of the scoring stage (f_O beside f_C)
     weights: FactorWeightsConfig = FactorWeightsConfig()

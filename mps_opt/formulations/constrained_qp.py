@@ -32,14 +32,13 @@ from mps_opt.factors.graph import CandidateBatch, prepare
 from mps_opt.formulations._constrained import (FAMILIES, constrained_smoothing_qp, family_rows,
                                                select_rows, violations)
 from mps_opt.formulations._road_edges import road_edge_grid
-from mps_opt.formulations.base import FormulationConfig, Refinement, _Strict
+from mps_opt.formulations.base import FormulationConfig, Refinement, SolverSlot, _Strict
 from mps_opt.formulations.selection import softmin_draw
 from mps_opt.formulations.two_step import (empty_refinement, scorer_from, selected_world,
                                            unusable_candidates)
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveStatus
 from mps_opt.proposals.base import ProposalSet
-from mps_opt.scene import SceneHistory
-from mps_opt.solvers.registry import build_backend, check_supports, get_backend
+from mps_opt.scene import STEP_SECONDS, SceneHistory
 
 
 class TypeLimits(_Strict):
@@ -87,6 +86,7 @@ class RoadEdgeConstraintConfig(_Strict):
 class ConstrainedQPConfig(FormulationConfig):
     name: str = "constrained_qp"
     solver: str = "clarabel"
+    smoother: str = "closed_form"  # the unconstrained optimum (run in float64)
     limits: LimitsConfig = LimitsConfig()
     road_edge: RoadEdgeConstraintConfig = RoadEdgeConstraintConfig()
     screen: bool = True  # only trajectories whose unconstrained optimum violates a row
@@ -252,7 +252,7 @@ def _take(qp, rows):
 
 
 def batch_weights(cfg: FormulationConfig):
-    return cfg.weights.smoothing(cfg.dt)
+    return cfg.weights.smoothing(STEP_SECONDS)
 
 
 class ConstrainedQP:
@@ -261,15 +261,17 @@ class ConstrainedQP:
     Config = ConstrainedQPConfig
     name = "constrained_qp"
     problem_class = ProblemClass.QP
+    # the smoother in float64: its optimum is the exact answer of every QP it screens out
+    solvers = {"backend": SolverSlot("solver", ProblemClass.QP),
+               "smoother": SolverSlot("smoother", ProblemClass.LEAST_SQUARES,
+                                      {"dtype": "float64"})}
 
-    def __init__(self, config: ConstrainedQPConfig | None = None, solver_config=None):
-        from mps_opt.presets import load_preset
-
-        self.config = config or ConstrainedQPConfig()
-        self.solver_config = solver_config or load_preset("solver", self.config.solver)
-        self.backend = build_backend(self.solver_config)
-        check_supports(self.backend, ProblemClass.QP)
-        self.smoother = get_backend("closed_form", dtype="float64")
+    def __init__(self, config: ConstrainedQPConfig, backend, smoother):
+        """``backend``: a QP backend; ``smoother``: a least-squares backend (the
+        unconstrained optimum that screens the QPs)."""
+        self.config = config
+        self.backend = backend
+        self.smoother = smoother
         self.scorer = scorer_from(self.config)
 
     def refine(self, history: SceneHistory, proposals: ProposalSet,
@@ -279,7 +281,7 @@ class ConstrainedQP:
         if N == 0 or J == 0:
             rng.random(K)
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
-        batch = prepare(history, proposals, self.config.dt)
+        batch = prepare(history, proposals, STEP_SECONDS)
         t1 = time.perf_counter()
         smooth = self.smoother.solve(SmoothingProblem(
             anchors=batch.anchors, goals=batch.goals,
@@ -288,7 +290,6 @@ class ConstrainedQP:
         t2 = time.perf_counter()
         states, counts, fallbacks, iters, nqp = solve_constrained(
             self.config, self.backend, batch, history, np.asarray(smooth.solution))
-        self.last_qp_count = nqp  # diagnostics: trajectories that went to the QP backend
         t3 = time.perf_counter()
         totals, _ = self.scorer.energies(states, batch, history.scenario)
         E = sum(totals.values())
@@ -300,4 +301,4 @@ class ConstrainedQP:
         return Refinement(traj, chosen, E, totals, dict(counts), batch.fallbacks + fallbacks,
                           {"prepare": t1 - t0, "smooth": t2 - t1, "qp": t3 - t2,
                            "score": t4 - t3, "select": t5 - t4},
-                          iters)
+                          iters, {"qp_trajectories": int(nqp)})

@@ -51,7 +51,7 @@ from mps_opt.formulations.two_step import (TwoStep, empty_refinement, frame_to_w
                                            status_counts)
 from mps_opt.problems import ProblemClass, SolveStatus
 from mps_opt.proposals.base import ProposalSet
-from mps_opt.scene import SceneHistory
+from mps_opt.scene import STEP_SECONDS, SceneHistory
 
 class FactorizedConfig(FormulationConfig):
     name: str = "factorized"
@@ -131,8 +131,8 @@ class Factorized(TwoStep):
     name = "factorized"
     problem_class = ProblemClass.LEAST_SQUARES
 
-    def __init__(self, config: FactorizedConfig | None = None, solver_config=None):
-        super().__init__(config or FactorizedConfig(), solver_config)
+    def __init__(self, config: FactorizedConfig, backend):
+        super().__init__(config, backend)
 
     def refine(self, history: SceneHistory, proposals: ProposalSet,
                rng: np.random.Generator) -> Refinement:
@@ -142,7 +142,7 @@ class Factorized(TwoStep):
         if N == 0 or J == 0:
             rng.random((K, max(N, 1)))
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
-        batch = prepare(history, proposals, cfg.dt)
+        batch = prepare(history, proposals, STEP_SECONDS)
         t1 = time.perf_counter()
         res, states, non_finite = self.smooth_with_fallback(batch)
         t2 = time.perf_counter()

@@ -23,9 +23,9 @@ from pydantic import Field
 
 from mps_opt.factors.graph import edge_index
 from mps_opt.formulations._joint import refine_jointly, two_step_for
-from mps_opt.formulations.base import FormulationConfig
+from mps_opt.formulations.base import FormulationConfig, SolverSlot
 from mps_opt.problems import ProblemClass, SolveStatus, TrajectoryNLP
-from mps_opt.solvers.registry import build_backend, check_supports
+from mps_opt.scene import STEP_SECONDS
 
 
 class NLPConfig(FormulationConfig):
@@ -71,7 +71,7 @@ def candidate_nlp(cfg: NLPConfig, batch, scenario, scorer, X0, k: int, j: int) -
         anchors=np.asarray(batch.anchors[k, j], np.float64),
         goals=np.asarray(batch.goals[k, j], np.float64), current=batch.current[k],
         valid=active, initial=X0, heading=H, length=length, width=width,
-        edge_points=pts, edge_mask=mask, pairs=pairs, weights=w.smoothing(cfg.dt),
+        edge_points=pts, edge_mask=mask, pairs=pairs, weights=w.smoothing(STEP_SECONDS),
         obstacle_weight=w.obstacle, collision_weight=w.collision,
         length_scale=fields.length_scale, width_scale=fields.width_scale,
         smooth_max_temperature=cfg.smooth_max_temperature)
@@ -92,16 +92,15 @@ class NLP:
     Config = NLPConfig
     name = "nlp"
     problem_class = ProblemClass.NLP
+    solvers = {"backend": SolverSlot("solver", ProblemClass.NLP),
+               "smoother": SolverSlot("smoother", ProblemClass.LEAST_SQUARES)}
 
-    def __init__(self, config: NLPConfig | None = None, solver_config=None):
-        from mps_opt.presets import load_preset
-
-        self.config = config or NLPConfig()
-        self.solver_config = solver_config or load_preset("solver", self.config.solver)
-        self.backend = build_backend(self.solver_config)
-        check_supports(self.backend, ProblemClass.NLP)
-        self.two_step = two_step_for(self.config, load_preset("solver", self.config.smoother))
-        self.last_info: list[dict] = []
+    def __init__(self, config: NLPConfig, backend, smoother):
+        """``backend``: an NLP backend; ``smoother``: the least-squares backend of the
+        two_step warm start."""
+        self.config = config
+        self.backend = backend
+        self.two_step = two_step_for(self.config, smoother)
 
     def refine(self, history, proposals, rng: np.random.Generator):
         cfg = self.config

@@ -16,7 +16,7 @@ from mps_opt.formulations.two_step import (empty_refinement, scorer_from, select
                                            unusable_candidates)
 from mps_opt.problems import ProblemClass, SolveStatus
 from mps_opt.proposals.base import ProposalSet
-from mps_opt.scene import SceneHistory
+from mps_opt.scene import STEP_SECONDS, SceneHistory
 
 
 class NoRefinementConfig(FormulationConfig):
@@ -29,9 +29,10 @@ class NoRefinement:
     name = "no_refinement"
     problem_class = ProblemClass.LEAST_SQUARES  # nothing is solved
 
-    def __init__(self, config: NoRefinementConfig | None = None, solver_config=None):
-        self.config = config or NoRefinementConfig()
-        self.solver_config = solver_config  # unused
+    solvers: dict = {}  # nothing is solved
+
+    def __init__(self, config: NoRefinementConfig):
+        self.config = config
         self.scorer = scorer_from(self.config)
 
     def refine(self, history: SceneHistory, proposals: ProposalSet,
@@ -42,7 +43,7 @@ class NoRefinement:
             rng.integers(0, max(J, 1), size=K)
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
         chosen = uniform_draw(K, J, rng)
-        batch = prepare(history, proposals, self.config.dt)
+        batch = prepare(history, proposals, STEP_SECONDS)
         states = batch.finite_difference_states()
         t1 = time.perf_counter()
         totals, _ = self.scorer.energies(states, batch, history.scenario,

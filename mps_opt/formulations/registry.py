@@ -1,83 +1,68 @@
-"""The table of formulations, by name, and ``build_formulation``.
+"""Formulations by name, found by convention: formulation ``<name>`` is the class whose
+``name`` is ``"<name>"`` in the module ``mps_opt/formulations/<name>.py``. Adding a
+formulation is that module plus its preset ``mps_opt/presets/formulations/<name>.yaml``;
+no table to edit.
 
-A formulation class lives in its own module, has a pydantic ``Config`` class attribute
-(a subclass of :class:`mps_opt.formulations.base.FormulationConfig`) and is constructed
-as ``cls(formulation_config, solver_config)``.
+A formulation class has a pydantic ``Config`` class attribute (a subclass of
+:class:`mps_opt.formulations.base.FormulationConfig`), a ``solvers`` mapping of
+constructor arguments to :class:`~mps_opt.formulations.base.SolverSlot` and ``refine``;
+the config layer (:func:`mps_opt.build.build_formulation`) constructs it as
+``cls(formulation_config, **backends)``.
 """
 
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+import pkgutil
+from functools import lru_cache
 
+import mps_opt.formulations as _package
 from mps_opt.errors import ConfigError
 
 
-@dataclass(frozen=True)
-class FormulationSpec:
-    name: str
-    module: str
-    attr: str
+def _formulation_in(module) -> type | None:
+    name = module.__name__.rsplit(".", 1)[-1]
+    for obj in vars(module).values():
+        if (isinstance(obj, type) and obj.__module__ == module.__name__
+                and getattr(obj, "name", None) == name and callable(getattr(obj, "refine", None))
+                and hasattr(obj, "Config") and hasattr(obj, "solvers")):
+            return obj
+    return None
 
 
-FORMULATIONS: tuple[FormulationSpec, ...] = (
-    FormulationSpec("no_refinement", "mps_opt.formulations.no_refinement", "NoRefinement"),
-    FormulationSpec("two_step", "mps_opt.formulations.two_step", "TwoStep"),
-    FormulationSpec("factorized", "mps_opt.formulations.factorized", "Factorized"),
-    # core-opt (rows to be adjusted by their owner)
-    FormulationSpec("constrained_qp", "mps_opt.formulations.constrained_qp", "ConstrainedQP"),
-    FormulationSpec("scp", "mps_opt.formulations.scp", "SCP"),
-    FormulationSpec("nlp", "mps_opt.formulations.nlp", "NLP"),
-)
-
-_TABLE = {s.name: s for s in FORMULATIONS}
-if len(_TABLE) != len(FORMULATIONS):
-    raise RuntimeError("duplicate formulation name in FORMULATIONS")
-
-
+@lru_cache(maxsize=None)
 def all_formulations() -> list[str]:
-    return list(_TABLE)
+    """Every formulation of the package, by name (imports the formulation modules; none
+    imports a solver package at module level)."""
+    names = []
+    for info in pkgutil.iter_modules(_package.__path__):
+        if info.name.startswith("_") or info.ispkg:
+            continue
+        module = importlib.import_module(f"{_package.__name__}.{info.name}")
+        if _formulation_in(module) is not None:
+            names.append(info.name)
+    return sorted(names)
 
 
 def formulation_class(name: str) -> type:
-    spec = _TABLE.get(name)
-    if spec is None:
-        raise ConfigError(f"unknown formulation {name!r}; known: {', '.join(_TABLE)}")
+    """The class of formulation ``name`` (ConfigError listing the known ones)."""
+    if not isinstance(name, str) or not name.isidentifier() or name.startswith("_"):
+        raise ConfigError(f"unknown formulation {name!r}; known: {', '.join(all_formulations())}")
+    module_name = f"{_package.__name__}.{name}"
     try:
-        module = importlib.import_module(spec.module)
+        module = importlib.import_module(module_name)
     except ModuleNotFoundError as e:
-        if e.name == spec.module:
-            raise ConfigError(f"formulation {name!r} is not implemented yet "
-                              f"(module {spec.module} missing)") from None
+        if e.name == module_name:
+            raise ConfigError(f"unknown formulation {name!r}; known: "
+                              f"{', '.join(all_formulations())}") from None
         raise
-    return getattr(module, spec.attr)
+    cls = _formulation_in(module)
+    if cls is None:
+        raise ConfigError(f"unknown formulation {name!r} (module {module_name} defines no "
+                          f"formulation class named {name!r}); known: "
+                          f"{', '.join(all_formulations())}")
+    return cls
 
 
 def config_class(name: str) -> type:
     return formulation_class(name).Config
-
-
-def build_formulation(formulation_config, solver_config=None):
-    """Build a formulation from validated configs (``load_preset`` results).
-
-    ``solver_config`` None -> the formulation's default solver preset
-    (``formulation_config.solver``).
-    """
-    cls = formulation_class(formulation_config.name)
-    if not isinstance(formulation_config, cls.Config):
-        formulation_config = cls.Config.model_validate(formulation_config.model_dump())
-    if solver_config is None:
-        from mps_opt.presets import load_preset
-
-        solver_config = load_preset("solver", formulation_config.solver)
-    return cls(formulation_config, solver_config)
-
-
-def load_formulation(name_or_path: str, solver: str | None = None,
-                     overrides: dict | None = None, solver_overrides: dict | None = None):
-    """Presets -> formulation in one call: ``load_formulation("two_step", "gauss_newton")``."""
-    from mps_opt.presets import load_preset
-
-    fconf = load_preset("formulation", name_or_path, overrides)
-    sconf = load_preset("solver", solver or fconf.solver, solver_overrides)
-    return build_formulation(fconf, sconf)

@@ -15,32 +15,23 @@ from pydantic import Field
 
 from mps_opt.formulations._joint import overlapping_now, refine_jointly, road_setup, two_step_for
 from mps_opt.formulations._scp import CandidateScene, SCPSettings, scp_candidate
-from mps_opt.formulations.base import FormulationConfig
+from mps_opt.formulations.base import FormulationConfig, SolverSlot
 from mps_opt.problems import ProblemClass
-from mps_opt.solvers.registry import build_backend, check_supports
+from mps_opt.scene import STEP_SECONDS
 
 
-class SCPConfig(FormulationConfig):
+class SCPConfig(FormulationConfig, SCPSettings):
+    """The scp preset: the shared factor settings, the SCP algorithm's knobs
+    (:class:`~mps_opt.formulations._scp.SCPSettings`, passed to it as they are) and what
+    is refined."""
+
     name: str = "scp"
     solver: str = "osqp"  # the QP backend of the convexified subproblems
     smoother: str = "closed_form"  # the two_step smoothing before the joint refinement
     refine_top: int = Field(1, ge=1)  # M: candidates per rollout refined jointly
-    collision_margin: float = Field(0.1, ge=0)  # m between boxes
-    road_margin: float = Field(0.2, ge=0)  # m between a box and a road edge
     road_agent_types: list[str] = ["vehicle"]
     road_radius: float = Field(5.0, gt=0)
-    road_cap: float = Field(3.0, gt=0)  # m of off-road violation counted at most
     road_grid_cell: float = Field(1.0, gt=0)
-    penalty: float = Field(100.0, gt=0)  # merit per metre of violation per step
-    trust_radius: float = Field(2.0, gt=0)  # m, initial
-    trust_min: float = Field(0.02, gt=0)
-    trust_max: float = Field(3.0, gt=0)
-    max_iterations: int = Field(15, ge=1)  # QPs per candidate
-    heading_rounds: int = Field(3, ge=1)  # SCP rounds with box headings refreshed
-    time_limit: float = Field(10.0, gt=0)  # s per candidate
-    qp_threads: int = Field(1, ge=1)  # component QPs of one SCP iteration in parallel
-    accept_ratio: float = Field(0.1, gt=0, lt=1)
-    tolerance: float = Field(1e-2, gt=0)  # stop: predicted decrease < tol * (1 + merit)
     # options passed to the backend's solve for the subproblems (keys of its config):
     # SCP steps need far less accuracy than the smoothing agreement tests
     qp_options: dict[str, float | int | bool | str] = {"eps_abs": 1e-4, "eps_rel": 1e-4,
@@ -51,29 +42,22 @@ class SCP:
     Config = SCPConfig
     name = "scp"
     problem_class = ProblemClass.QP
+    solvers = {"backend": SolverSlot("solver", ProblemClass.QP),
+               "smoother": SolverSlot("smoother", ProblemClass.LEAST_SQUARES)}
 
-    def __init__(self, config: SCPConfig | None = None, solver_config=None):
-        from mps_opt.presets import load_preset
-
-        self.config = config or SCPConfig()
-        self.solver_config = solver_config or load_preset("solver", self.config.solver)
-        self.backend = build_backend(self.solver_config)
-        check_supports(self.backend, ProblemClass.QP)
-        self.two_step = two_step_for(self.config, load_preset("solver", self.config.smoother))
+    def __init__(self, config: SCPConfig, backend, smoother):
+        """``backend``: the QP backend of the subproblems; ``smoother``: the
+        least-squares backend of the two_step smoothing before the joint refinement."""
+        self.config = config
+        self.backend = backend
+        self.two_step = two_step_for(self.config, smoother)
         c = self.config
-        self.settings = SCPSettings(
-            collision_margin=c.collision_margin, road_margin=c.road_margin, penalty=c.penalty,
-            trust_radius=c.trust_radius, trust_min=c.trust_min, trust_max=c.trust_max,
-            max_iterations=c.max_iterations, time_limit=c.time_limit,
-            accept_ratio=c.accept_ratio, tolerance=c.tolerance, min_speed=c.field.min_speed,
-            road_cap=c.road_cap, heading_rounds=c.heading_rounds, qp_threads=c.qp_threads)
-        self.last_info: list[dict] = []
         known = set(type(self.backend.config).model_fields)
         self._qp_options = {k: v for k, v in c.qp_options.items() if k in known}
 
     def refine(self, history, proposals, rng: np.random.Generator):
         c = self.config
-        weights = c.weights.smoothing(c.dt)
+        weights = c.weights.smoothing(STEP_SECONDS)
         cache: dict = {}
 
         def one(batch, X0, k, j):
@@ -88,8 +72,8 @@ class SCP:
                 goals=np.asarray(batch.goals[k, j], np.float64), current=batch.current[k],
                 heading0=batch.heading0[k], present=batch.present[k], length=batch.length,
                 width=batch.width, road_kept=kept[k], road_need=need[k], grid=grid,
-                origin=batch.origin, overlapping=cache[k])
-            out = scp_candidate(X0, scene, weights, self.settings, self.backend,
+                origin=batch.origin, min_speed=c.field.min_speed, overlapping=cache[k])
+            out = scp_candidate(X0, scene, weights, c, self.backend,
                                 self._qp_options)
             info = {"iterations": out.iterations, "accepted": out.accepted,
                     "merit_start": out.merit_start, "merit": out.merit,

@@ -11,12 +11,11 @@ import numpy as np
 
 from mps_opt.factors.graph import (CandidateBatch, EdgeSettings, FactorWeights, Scorer,
                                    field_params, prepare)
-from mps_opt.formulations.base import FormulationConfig, Refinement
+from mps_opt.formulations.base import FormulationConfig, Refinement, SolverSlot
 from mps_opt.formulations.selection import softmin_draw
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveStatus
 from mps_opt.proposals.base import ProposalSet
-from mps_opt.scene import SceneHistory
-from mps_opt.solvers.registry import build_backend, check_supports
+from mps_opt.scene import STEP_SECONDS, SceneHistory
 
 
 class TwoStepConfig(FormulationConfig):
@@ -54,7 +53,7 @@ def frame_to_world(traj: np.ndarray, batch: CandidateBatch) -> np.ndarray:
 
 
 def scorer_from(config: FormulationConfig) -> Scorer:
-    return Scorer(FactorWeights.from_config(config.weights, config.dt),
+    return Scorer(FactorWeights.from_config(config.weights, STEP_SECONDS),
                   field_params(config.field), EdgeSettings.from_config(config.field),
                   threads=config.threads)
 
@@ -81,14 +80,12 @@ class TwoStep:
     Config = TwoStepConfig
     name = "two_step"
     problem_class = ProblemClass.LEAST_SQUARES
+    solvers = {"backend": SolverSlot("solver", ProblemClass.LEAST_SQUARES)}
 
-    def __init__(self, config: TwoStepConfig | None = None, solver_config=None):
-        from mps_opt.presets import load_preset
-
-        self.config = config or TwoStepConfig()
-        self.solver_config = solver_config or load_preset("solver", self.config.solver)
-        self.backend = build_backend(self.solver_config)
-        check_supports(self.backend, ProblemClass.LEAST_SQUARES)
+    def __init__(self, config: TwoStepConfig, backend):
+        """``backend``: a constructed least-squares solver backend (the smoothing)."""
+        self.config = config
+        self.backend = backend
         self.scorer = scorer_from(self.config)
 
     def smooth(self, batch: CandidateBatch):
@@ -120,7 +117,7 @@ class TwoStep:
         if N == 0 or J == 0:
             rng.random(K)  # keep the generator stream independent of the scene
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
-        batch = prepare(history, proposals, self.config.dt)
+        batch = prepare(history, proposals, STEP_SECONDS)
         t1 = time.perf_counter()
         res, states, non_finite = self.smooth_with_fallback(batch)
         t2 = time.perf_counter()

@@ -96,3 +96,53 @@ def build_proposal(name: str, **options) -> ProposalModel:
         return BUILTIN[name](**options)
     except TypeError as e:
         raise ConfigError(f"proposal {name!r}: bad options {sorted(options)}: {e}") from e
+
+
+def check_options(name: str, options: dict) -> None:
+    """Refuse bad proposal options before any scenario runs (ConfigError naming the model
+    and the option): unknown names, wrong types, values the model rejects. Dataclass
+    models (constant_velocity, lane_graph) are validated field by field; idm by its typed
+    options; learned and plug-ins by their constructor's signature (the checkpoint is
+    not loaded here)."""
+    import dataclasses
+    import inspect
+
+    from pydantic import TypeAdapter, ValidationError
+
+    options = dict(options or {})
+    if ":" in name:
+        target = load_plugin_class(name)
+    elif name not in BUILTIN:
+        raise BackendUnavailable(f"unknown proposal model {name!r}; available: "
+                                 f"{', '.join(BUILTIN)} or 'package.module:ClassName'")
+    elif name == "learned":
+        from mps_opt.proposals.learned import LearnedProposal
+
+        target = LearnedProposal.from_checkpoint
+    else:
+        target = {"constant_velocity": "mps_opt.proposals.constant_velocity:ConstantVelocityProposal",
+                  "lane_graph": "mps_opt.proposals.lane_graph:LaneGraphProposal",
+                  "idm": "mps_opt.proposals.idm:IDMProposal"}[name]
+        target = load_plugin_class(target)
+    if isinstance(target, type) and dataclasses.is_dataclass(target):
+        known = {f.name for f in dataclasses.fields(target) if f.init}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigError(f"proposal {name!r}: unknown option {unknown[0]!r}; known: "
+                              f"{', '.join(sorted(known))}")
+        try:
+            TypeAdapter(target).validate_python(options)
+        except ValidationError as e:
+            err = e.errors()[0]
+            key = ".".join(str(x) for x in err["loc"])
+            raise ConfigError(f"proposal {name!r}: option {key!r}: {err['msg']}") from None
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"proposal {name!r}: {e}") from None
+        return
+    if name == "idm":
+        target(**options)  # validates its typed options, ConfigError naming the key
+        return
+    try:
+        inspect.signature(target).bind(**options)
+    except TypeError as e:
+        raise ConfigError(f"proposal {name!r}: bad options {sorted(options)}: {e}") from None

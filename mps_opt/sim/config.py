@@ -22,7 +22,7 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mps_opt.errors import ConfigError
+from mps_opt.errors import BackendUnavailable, ConfigError
 
 SECTIONS = ("sim", "proposal", "formulation", "solver", "submission")
 
@@ -49,8 +49,9 @@ class SimConfig(_Strict):
       MPS plan. ``mps``: its own MPS call (separate proposals, refinement and draw), the
       challenge's factorization of SDC and world policies. ``log_replay``: the logged
       future. ``constant_velocity``: its velocity at each replan.
-    min_speed: below this speed (m/s) an agent's heading is held, not taken from its
-      velocity direction.
+
+    The heading rule of executed states (held below a speed) is the formulation's
+    ``field.min_speed``, the same one its factors use.
     """
 
     rollouts: int = Field(32, ge=1)
@@ -61,7 +62,14 @@ class SimConfig(_Strict):
     rollout_group: int = Field(0, ge=0)
     seed: int = 0
     ego_policy: Literal["joint", "mps", "log_replay", "constant_velocity"] = "joint"
-    min_speed: float = Field(0.5, ge=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "min_speed" in data:
+            raise ValueError("min_speed is set once, as formulation.field.min_speed (the "
+                             "heading rule of the factors and of the executed states)")
+        return data
 
     @model_validator(mode="after")
     def _plan_covers_execution(self):
@@ -253,9 +261,25 @@ def resolve_run_config(
     else:
         sconf = load_preset("solver", fconf.solver, s_over)
 
+    # config.yaml files written before min_speed had one home hold sim.min_speed
+    sim_data = dict(data.get("sim") or {})
+    if "min_speed" in sim_data:
+        legacy = sim_data.pop("min_speed")
+        if legacy != fconf.field.min_speed:
+            raise ConfigError(f"{where}: key 'sim.min_speed': set it as "
+                              f"formulation.field.min_speed (now {fconf.field.min_speed}), "
+                              f"the one heading rule of factors and executed states")
+    proposal_config = _validate_section(ProposalConfig, data.get("proposal") or {}, where,
+                                        "proposal")
+    from mps_opt.proposals.registry import check_options
+
+    try:
+        check_options(proposal_config.name, proposal_config.options)
+    except (ConfigError, BackendUnavailable) as e:
+        raise ConfigError(f"{where}: key 'proposal': {e}") from None
     return RunConfig(
-        sim=_validate_section(SimConfig, data.get("sim") or {}, where, "sim"),
-        proposal=_validate_section(ProposalConfig, data.get("proposal") or {}, where, "proposal"),
+        sim=_validate_section(SimConfig, sim_data, where, "sim"),
+        proposal=proposal_config,
         formulation=fconf.model_dump(mode="json"),
         solver=sconf.model_dump(mode="json"),
         submission=_validate_submission(data.get("submission"), where),

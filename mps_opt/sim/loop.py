@@ -143,12 +143,12 @@ class Simulator:
     """Runs the closed loop for one scenario with a built proposal model and formulation."""
 
     def __init__(self, config: RunConfig, proposal_model=None, formulation=None):
-        from mps_opt.formulations.registry import build_formulation
-        from mps_opt.proposals.registry import build_proposal
+        from mps_opt.build import build_formulation, build_proposal_model
 
         self.config = config
-        self.proposal = proposal_model or build_proposal(config.proposal.name,
-                                                         **config.proposal.options)
+        self.min_speed = config.formulation_config().field.min_speed
+        self.proposal = proposal_model or build_proposal_model(config.proposal.name,
+                                                               config.proposal.options)
         self.formulation = formulation or build_formulation(config.formulation_config(),
                                                             config.solver_config())
 
@@ -206,7 +206,7 @@ class Simulator:
             # Streams per group: proposals, world selection, SDC proposals, SDC selection.
             seeds = np.random.SeedSequence(root.entropy, spawn_key=(g,)).spawn(4)
             rng_prop, rng_sel, rng_ego_prop, rng_ego_sel = (np.random.default_rng(s) for s in seeds)
-            history = initial_history(scenario, agents, len(group), dt=0.1)
+            history = initial_history(scenario, agents, len(group))
             done = 0
             while done < T:
                 r = min(sim.replan_every, T - done)
@@ -219,7 +219,7 @@ class Simulator:
                                                       rng_ego_prop, rng_ego_sel, stats)
                 t0 = time.perf_counter()
                 heading = heading_from_velocity(states[..., 2:], history.current_heading,
-                                                sim.min_speed)
+                                                self.min_speed)
                 history = _append(history, states, heading)
                 stats.seconds["append"] += time.perf_counter() - t0
                 done += r

@@ -7,7 +7,7 @@ import numpy as np
 from mps_opt.factors.fields import headings_from_velocity
 from mps_opt.factors.graph import prepare
 from mps_opt.factors.scoring import collision_energy, collision_energy_reference
-from mps_opt.formulations.registry import load_formulation
+from mps_opt.build import load_formulation
 
 
 def _smoothed_candidates(history, seed):

@@ -23,13 +23,51 @@ def test_solver_presets_load(name):
 
 @pytest.mark.parametrize("name", ["two_step", "no_refinement"])
 def test_formulation_presets_load_and_build(name):
-    from mps_opt.formulations import load_formulation
+    from mps_opt.build import load_formulation
 
     cfg = load_preset("formulation", name)
     assert cfg.name == name and cfg.solver
-    assert cfg.weights.velocity_change == 2.0 and cfg.dt == 0.1
+    assert cfg.weights.velocity_change == 2.0
     f = load_formulation(name)
     assert f.name == name
+
+
+def test_step_length_is_not_a_setting(tmp_path):
+    # old config.yaml files say dt: 0.1 (accepted); any other step is refused by name
+    assert load_preset("formulation", "two_step", {"dt": 0.1}) == load_preset("formulation",
+                                                                             "two_step")
+    with pytest.raises(ConfigError, match=r"two_step.yaml: key .*dt is not a setting: the "
+                                          r"step is 0.1 s"):
+        load_preset("formulation", "two_step", {"dt": 0.2})
+
+
+def test_min_speed_has_one_home():
+    from mps_opt.sim.config import resolve_run_config
+
+    base = resolve_run_config()
+    # a config.yaml of an earlier run holds sim.min_speed equal to the field's: accepted
+    old = resolve_run_config(base={"sim": {"min_speed": 0.5}})
+    assert old == base
+    with pytest.raises(ConfigError, match=r"key 'sim.min_speed': set it as "
+                                          r"formulation.field.min_speed \(now 0.5\)"):
+        resolve_run_config(overrides={"sim.min_speed": "1.0"})
+    moved = resolve_run_config(overrides={"formulation.field.min_speed": "1.0"})
+    assert moved.formulation_config().field.min_speed == 1.0
+
+
+def test_formulations_receive_constructed_backends():
+    from mps_opt.build import build_formulation, load_formulation
+    from mps_opt.solvers.closed_form import ClosedFormBackend
+    from mps_opt.solvers.clarabel_ import ClarabelBackend
+
+    cq = load_formulation("constrained_qp")
+    assert isinstance(cq.backend, ClarabelBackend)
+    # the screening smoother is the preset's closed form, in float64 (fixed by the slot)
+    assert isinstance(cq.smoother, ClosedFormBackend) and cq.smoother.config.dtype == "float64"
+    # a solver that cannot solve the slot's problem class is refused before any scenario
+    with pytest.raises(Exception, match="cannot solve qp problems"):
+        build_formulation(load_preset("formulation", "constrained_qp"),
+                          load_preset("solver", "gauss_newton"))
 
 
 def test_dotted_overrides_and_string_values():

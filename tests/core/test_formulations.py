@@ -7,7 +7,7 @@ import pytest
 
 from mps_opt.cli.bench_solvers import cv_like_anchors
 from mps_opt.factors import FACTOR_TYPES
-from mps_opt.formulations import load_formulation
+from mps_opt.build import load_formulation
 from mps_opt.proposals.base import ProposalSet
 
 J, F = 4, 20

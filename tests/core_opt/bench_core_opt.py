@@ -27,6 +27,7 @@ from mps_opt.problems import SmoothingProblem
 from mps_opt.proposals.lane_graph import LaneGraphProposal
 from mps_opt.scene import initial_history
 from mps_opt.solvers.registry import get_backend
+from mps_opt.build import build_formulation
 
 
 def scene(K: int, J: int, F: int = 80, seed: int = 0):
@@ -67,13 +68,13 @@ def smoothing():
 
 
 def joint(kind: str, K: int):
-    from mps_opt.formulations.nlp import NLP
-    from mps_opt.formulations.scp import SCP
-    from mps_opt.formulations.two_step import TwoStep
+    from mps_opt.formulations.nlp import NLPConfig
+    from mps_opt.formulations.scp import SCPConfig
+    from mps_opt.formulations.two_step import TwoStepConfig
 
     sc, hist, props = scene(K, 16, seed=1)
-    two = TwoStep().refine(hist, props, np.random.default_rng(0))
-    form = SCP() if kind == "scp" else NLP()
+    two = build_formulation(TwoStepConfig()).refine(hist, props, np.random.default_rng(0))
+    form = build_formulation(SCPConfig()) if kind == "scp" else build_formulation(NLPConfig())
     t = time.perf_counter()
     out = form.refine(hist, props, np.random.default_rng(0))
     total = time.perf_counter() - t
@@ -91,8 +92,8 @@ def joint(kind: str, K: int):
         k = np.arange(K)
         return (ref.factor_energies["obstacle"][k, j] + ref.factor_energies["collision"][k, j])
 
-    its = [i["iterations"] for i in form.last_info]
-    secs = [i["seconds"] for i in form.last_info]
+    its = [i["iterations"] for i in out.info["candidates"]]
+    secs = [i["seconds"] for i in out.info["candidates"]]
     print(f"{kind} on the real scene: N={hist.num_agents}, K={K} rollouts, J=16 lane_graph "
           f"candidates, F=80, M=1; total {total:.2f} s ({out.seconds})")
     print("per candidate: iterations", its, "mean", np.mean(its), "| seconds", np.round(secs, 2),
@@ -104,7 +105,7 @@ def joint(kind: str, K: int):
 
 
 def constrained(K: int, settings: list[str]):
-    from mps_opt.formulations.constrained_qp import (ConstrainedQP, ConstrainedQPConfig,
+    from mps_opt.formulations.constrained_qp import (ConstrainedQPConfig,
                                                      solve_constrained)
     from mps_opt.presets import load_preset
 
@@ -124,11 +125,11 @@ def constrained(K: int, settings: list[str]):
     for setting in settings:
         solver, _, fam = setting.partition(":")
         cfg = ConstrainedQPConfig(solver=solver, screen_families=fam != "nofamilies")
-        form = ConstrainedQP(cfg, load_preset("solver", solver))
+        form = build_formulation(cfg, load_preset("solver", solver))
         t = time.perf_counter()
         out = form.refine(hist, props, np.random.default_rng(0))
         total = time.perf_counter() - t
-        nqp, its, fb = form.last_qp_count, out.iterations, out.fallbacks
+        nqp, its, fb = out.info["qp_trajectories"], out.iterations, out.fallbacks
         dev, counts = float("nan"), out.status_counts
         if K <= 4:  # agreement of every trajectory (a second solve: skipped for large K)
             states, counts, fb, its, nqp = solve_constrained(cfg, form.backend, batch, hist,

@@ -16,6 +16,7 @@ from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_const
 from mps_opt.problems import QuadraticProgram, SmoothingProblem, SolveStatus
 from mps_opt.solvers import registry
 from mps_opt.solvers.batched_ipm import _band_cholesky, _band_solve
+from mps_opt.build import build_formulation
 
 from .conftest import dense_reference, random_smoothing, real_smoothing, relative_deviation
 from .test_constrained_qp import _limits_problem, _reference
@@ -161,12 +162,11 @@ def test_wide_band_goes_to_fallback():
 @pytest.mark.parametrize("name", ["batched_ipm"])
 def test_formulation_preset_runs_with_backend(name):
     from .test_constrained_qp import _road_scene
-    from mps_opt.formulations.constrained_qp import ConstrainedQP
 
     sc, hist, props = _road_scene()
-    ref = ConstrainedQP(ConstrainedQPConfig(temperature=0.0, solver="clarabel", screen=False)
+    ref = build_formulation(ConstrainedQPConfig(temperature=0.0, solver="clarabel", screen=False)
                         ).refine(hist, props, np.random.default_rng(0))
-    out = ConstrainedQP(ConstrainedQPConfig(temperature=0.0, solver=name, screen=False)
+    out = build_formulation(ConstrainedQPConfig(temperature=0.0, solver=name, screen=False)
                         ).refine(hist, props, np.random.default_rng(0))
     cur = hist.current_state[0]
     assert relative_deviation(out.trajectory[0], ref.trajectory[0], cur) < TOL

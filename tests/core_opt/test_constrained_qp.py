@@ -8,11 +8,12 @@ import pytest
 
 from mps_opt.factors.graph import prepare
 from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
-from mps_opt.formulations.constrained_qp import (ConstrainedQP, ConstrainedQPConfig,
+from mps_opt.formulations.constrained_qp import (ConstrainedQPConfig,
                                                  trajectory_limits)
-from mps_opt.formulations.two_step import TwoStep
+from mps_opt.formulations.two_step import TwoStepConfig
 from mps_opt.lowering import smoothing_energy, smoothing_solution_dense
 from mps_opt.solvers import registry
+from mps_opt.build import build_formulation
 
 from .conftest import backend_params, random_smoothing, real_smoothing, relative_deviation
 from .scenes import line, make_scene, proposals_from
@@ -101,8 +102,8 @@ def _road_scene(F=30):
 def test_formulation_keeps_car_on_road_unlike_two_step():
     sc, hist, props = _road_scene()
     rng = np.random.default_rng(0)
-    two = TwoStep().refine(hist, props, np.random.default_rng(0))
-    cq = ConstrainedQP(ConstrainedQPConfig(temperature=0.0)).refine(hist, props, rng)
+    two = build_formulation(TwoStepConfig()).refine(hist, props, np.random.default_rng(0))
+    cq = build_formulation(ConstrainedQPConfig(temperature=0.0)).refine(hist, props, rng)
     # two_step follows the anchors across the edge; constrained_qp keeps the box inside
     assert two.trajectory[0, 0, :, 1].min() < -3.0
     y = cq.trajectory[0, 0, :, 1]
@@ -120,7 +121,7 @@ def test_formulation_backends_agree_on_road_scene():
     for name, opts in (("osqp", {}), ("clarabel", {}), ("ipopt", {}), ("cvxpy", {})):
         cfg = ConstrainedQPConfig(temperature=0.0, solver=name, screen=False)
         scfg = registry.config_class(name)(name=name, **opts)
-        out[name] = ConstrainedQP(cfg, scfg).refine(hist, props, np.random.default_rng(0))
+        out[name] = build_formulation(cfg, scfg).refine(hist, props, np.random.default_rng(0))
     ref = out["clarabel"].trajectory
     cur = hist.current_state[0]
     for name, r in out.items():
@@ -141,10 +142,10 @@ def test_real_scene_limits_hold():
     rng = np.random.default_rng(1)
     props = ConstantVelocityProposal(speed_noise=2.0, heading_noise=0.15).propose(hist, 40, 4, rng)
     cfg = ConstrainedQPConfig(temperature=0.0)
-    form = ConstrainedQP(cfg)
+    form = build_formulation(cfg)
     ref = form.refine(hist, props, np.random.default_rng(2))
     assert ref.fallbacks == 0
-    assert form.last_qp_count > 0  # some limits bind on the real scene
+    assert ref.info["qp_trajectories"] > 0  # some limits bind on the real scene
     # every trajectory of the chosen candidate satisfies its rows
     batch = prepare(hist, props, 0.1)
     lim = trajectory_limits(cfg, batch, hist, sc)

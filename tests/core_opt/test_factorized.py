@@ -14,8 +14,8 @@ from mps_opt.factors.pairwise import pair_tables
 from mps_opt.factors.scoring import collision_energy
 from mps_opt.formulations.discrete_mrf import (BIG, PairwiseMRF, colouring, gibbs, icm,
                                                min_sum_bp)
-from mps_opt.formulations.factorized import Factorized, FactorizedConfig, unique_candidates
-from mps_opt.formulations.registry import load_formulation
+from mps_opt.build import build_formulation, load_formulation
+from mps_opt.formulations.factorized import FactorizedConfig, unique_candidates
 from mps_opt.proposals.base import ProposalSet
 
 from .scenes import line, make_scene
@@ -131,7 +131,7 @@ def test_pair_tables_sum_to_the_joint_collision_energy(real_scenario):
 
     history = initial_history(real_scenario, sim_agent_indices(real_scenario), 2)
     proposals = build_proposal("lane_graph").propose(history, 40, 12, np.random.default_rng(0))
-    f = Factorized(FactorizedConfig(prior_weight=0.0))
+    f = build_formulation(FactorizedConfig(prior_weight=0.0))
     batch, states = _smoothed(f, history, proposals)
     K, J, N, F = batch.shape
     fields = f.scorer.fields

@@ -13,12 +13,13 @@ from mps_opt.factors.fields import headings_from_velocity
 from mps_opt.factors.graph import prepare
 from mps_opt.formulations._boxes import count_overlaps, separation
 from mps_opt.formulations.base import FactorWeightsConfig, FieldConfig
-from mps_opt.formulations.constrained_qp import ConstrainedQP, ConstrainedQPConfig, LimitsConfig, TypeLimits
-from mps_opt.formulations.nlp import NLP, NLPConfig, candidate_nlp
-from mps_opt.formulations.scp import SCP, SCPConfig
-from mps_opt.formulations.two_step import TwoStep, TwoStepConfig
+from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, LimitsConfig, TypeLimits
+from mps_opt.formulations.nlp import NLPConfig, candidate_nlp
+from mps_opt.formulations.scp import SCPConfig
+from mps_opt.formulations.two_step import TwoStepConfig
 from mps_opt.problems import SolveResult, SolveStatus
 from mps_opt.solvers._ipopt_nlp import nlp_energies
+from mps_opt.build import build_formulation
 
 from .scenes import line, make_scene, proposals_from
 
@@ -61,12 +62,12 @@ W = FactorWeightsConfig(collision=20.0, obstacle=20.0)
 
 
 def _two(weights=W):
-    return TwoStep(TwoStepConfig(temperature=0.0, weights=weights))
+    return build_formulation(TwoStepConfig(temperature=0.0, weights=weights))
 
 
 @pytest.mark.parametrize("make", [
-    lambda: SCP(SCPConfig(temperature=0.0, weights=W)),
-    lambda: NLP(NLPConfig(temperature=0.0, weights=W)),
+    lambda: build_formulation(SCPConfig(temperature=0.0, weights=W)),
+    lambda: build_formulation(NLPConfig(temperature=0.0, weights=W)),
 ], ids=["scp", "nlp"])
 def test_collision_course(make):
     sc, hist, props = _collision_scene()
@@ -82,18 +83,18 @@ def test_collision_course(make):
 def test_scp_removes_every_overlap_and_keeps_paper_weights_working():
     sc, hist, props = _collision_scene()
     two = _two(FactorWeightsConfig()).refine(hist, props, np.random.default_rng(0))
-    form = SCP(SCPConfig(temperature=0.0))
+    form = build_formulation(SCPConfig(temperature=0.0))
     out = form.refine(hist, props, np.random.default_rng(0))
     assert _overlaps(out, hist) == 0 < _overlaps(two, hist)
     assert _of(out) < _of(two)
-    info = form.last_info[0]
+    info = out.info["candidates"][0]
     assert info["status"] == "optimal" and info["iterations"] <= 10
     assert info["violation"] < 1e-3 < info["violation_start"]
 
 
 @pytest.mark.parametrize("make", [
-    lambda: SCP(SCPConfig(temperature=0.0, weights=W)),
-    lambda: NLP(NLPConfig(temperature=0.0, weights=W)),
+    lambda: build_formulation(SCPConfig(temperature=0.0, weights=W)),
+    lambda: build_formulation(NLPConfig(temperature=0.0, weights=W)),
 ], ids=["scp", "nlp"])
 def test_road_edge_crossing(make):
     sc, hist, props = _road_scene()
@@ -106,7 +107,7 @@ def test_road_edge_crossing(make):
 
 def test_scp_keeps_box_on_road():
     sc, hist, props = _road_scene()
-    out = SCP(SCPConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    out = build_formulation(SCPConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
     assert _offroad_steps(out) == 0
 
 
@@ -114,7 +115,7 @@ def test_only_the_best_m_candidates_are_refined_and_selectable():
     sc, hist = make_scene([[0.0, 0.0, 10.0, 0.0], [40.0, 0.5, -10.0, 0.0]])
     a = [np.stack([line([0, 0], [10, 0.3 * j], F), line([40, 0.5], [-10, 0], F)]) for j in range(4)]
     props = proposals_from(np.stack(a))
-    out = SCP(SCPConfig(temperature=1.0, refine_top=2)).refine(hist, props, np.random.default_rng(3))
+    out = build_formulation(SCPConfig(temperature=1.0, refine_top=2)).refine(hist, props, np.random.default_rng(3))
     assert np.isfinite(out.energies).sum() == 2
     assert np.isfinite(out.energies[0, out.chosen[0]])
 
@@ -137,10 +138,10 @@ class _Failing:
 
 def test_scp_failing_backend_falls_back_to_two_step():
     sc, hist, props = _collision_scene()
-    form = SCP(SCPConfig(temperature=0.0))
+    form = build_formulation(SCPConfig(temperature=0.0))
     form.backend = _Failing()
     out = form.refine(hist, props, np.random.default_rng(0))
-    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    two = build_formulation(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
     assert out.status_counts == {"numerical_error": 1}
     assert out.fallbacks == 1
     np.testing.assert_allclose(out.trajectory, two.trajectory, atol=1e-4)
@@ -150,7 +151,7 @@ def test_nlp_iteration_cap_is_a_status_never_an_exception():
     sc, hist, props = _collision_scene()
     from mps_opt.solvers.registry import get_backend
 
-    form = NLP(NLPConfig(temperature=0.0, weights=W), get_backend("ipopt", max_iter=1).config)
+    form = build_formulation(NLPConfig(temperature=0.0, weights=W), get_backend("ipopt", max_iter=1).config)
     out = form.refine(hist, props, np.random.default_rng(0))
     assert set(out.status_counts) <= {"max_iterations", "optimal"}
     assert np.isfinite(out.trajectory).all()
@@ -158,7 +159,7 @@ def test_nlp_iteration_cap_is_a_status_never_an_exception():
 
 def test_nlp_non_finite_data_is_invalid_input():
     sc, hist, props = _collision_scene()
-    form = NLP(NLPConfig(temperature=0.0))
+    form = build_formulation(NLPConfig(temperature=0.0))
     batch = prepare(hist, props, 0.1)
     X0 = form.two_step.smooth(batch).solution[0, 0].astype(np.float64)
     nlp = candidate_nlp(form.config, batch, sc, form.two_step.scorer, X0, 0, 0)
@@ -175,11 +176,11 @@ def test_constrained_qp_infeasible_is_a_status_with_fallback():
     props = proposals_from(line([0, 0], [10, 0], F)[None, None])
     cfg = ConstrainedQPConfig(temperature=0.0, limits=LimitsConfig(
         acceleration=TypeLimits(vehicle=0.5)))
-    out = ConstrainedQP(cfg).refine(hist, props, np.random.default_rng(0))
+    out = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
     assert out.fallbacks == 1
     assert "infeasible" in out.status_counts or any(
         k in out.status_counts for k in ("max_iterations", "numerical_error"))
-    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    two = build_formulation(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
     np.testing.assert_allclose(out.trajectory, two.trajectory, atol=1e-3)
 
 
@@ -192,7 +193,7 @@ def test_casadi_objective_mirrors_numpy_factors():
                         line([12, -1], [3, 0.2], F)])[None]
     props = proposals_from(anchors)
     cfg = NLPConfig(field=FieldConfig(cutoff=12.0), pair_buffer=50.0)
-    form = NLP(cfg)
+    form = build_formulation(cfg)
     batch = prepare(hist, props, 0.1)
     X0 = form.two_step.smooth(batch).solution[0, 0].astype(np.float64)
     X = X0 + np.random.default_rng(0).normal(scale=0.3, size=X0.shape)
@@ -236,10 +237,10 @@ def test_scp_real_scene_leaves_only_logged_overlaps():
     sc = load_scenario(REAL)
     hist = initial_history(sc, sim_agent_indices(sc), 1)
     props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
-    two = TwoStep(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
-    form = SCP(SCPConfig(temperature=0.0))
+    two = build_formulation(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    form = build_formulation(SCPConfig(temperature=0.0))
     out = form.refine(hist, props, np.random.default_rng(0))
-    assert out.fallbacks == 0 and form.last_info[0]["iterations"] <= 15
+    assert out.fallbacks == 0 and out.info["candidates"][0]["iterations"] <= 15
     tr = out.trajectory[0]
     h = headings_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
     i, j, t, _ = overlapping_pairs(tr[..., :2], h, hist.length, hist.width)

@@ -2,26 +2,13 @@
 # type, keep-off-road-edge half-planes at the anchors), then f_O + f_C scoring and
 # softmin. Only trajectories whose unconstrained optimum violates a limit are solved as
 # QPs (the others are already optimal).
+# Shared settings (factor weights, fields, temperature, scoring threads) come from the
+# one base, FormulationConfig in mps_opt/formulations/base.py (the paper's values);
+# set any of them here to override, e.g.  weights: {collision: 2.0}
 name: constrained_qp
+smoother: closed_form  # the unconstrained optimum that screens the QPs (run in float64)
 solver: clarabel     # interior point: 6x faster than OSQP here at the accuracy the agreement tests need;
                      # batched_ipm agrees (< 3e-5 relative) at about the same speed (bench_core_opt.py constrained)
-dt: 0.1
-temperature: 1.0
-weights:
-  motion: 1.0
-  goal: 1.0
-  linear_motion: 1.0
-  velocity_change: 2.0
-  obstacle: 1.0
-  collision: 1.0
-field:
-  length_scale: 1.0
-  width_scale: 1.0
-  cutoff: 3.0
-  road_edge_spacing: 0.5
-  obstacle_neighbors: 8
-  grid_cell: 1.0
-  min_speed: 0.5
 limits:
   enabled: true
   speed:          # m/s; null = no limit

@@ -2,26 +2,11 @@
 # sample) on the pairwise factor graph: unary f_M, f_G, f_L, f_A, f_O and the proposal's
 # prior, pairwise f_C between agents that can touch. BP + coordinate descent find the
 # mode, Gibbs sweeps at the softmin temperature draw each rollout's choice near it.
+# Shared settings (factor weights, fields, temperature, scoring threads) come from the
+# one base, FormulationConfig in mps_opt/formulations/base.py (the paper's values);
+# set any of them here to override, e.g.  weights: {collision: 2.0}
 name: factorized
 solver: closed_form
-dt: 0.1
-threads: 2            # f_O beside the pairwise tables
-temperature: 1.0      # softmin temperature of the draw; 0: the mode
-weights:
-  motion: 1.0
-  goal: 1.0
-  linear_motion: 1.0
-  velocity_change: 2.0
-  obstacle: 1.0
-  collision: 1.0
-field:
-  length_scale: 1.0
-  width_scale: 1.0
-  cutoff: 3.0
-  road_edge_spacing: 0.5
-  obstacle_neighbors: 8
-  grid_cell: 1.0
-  min_speed: 0.5
 max_candidates: 24    # distinct candidates kept per agent (the most drawn)
 prior_weight: 1.0     # weight of log(number of samples that drew the candidate)
 iterations: 10        # BP iterations (0: none)

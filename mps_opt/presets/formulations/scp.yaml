@@ -1,26 +1,12 @@
 # All agents of a candidate jointly: smoothing + separating-hyperplane collision rows and
 # road-edge half-planes (L1 slack penalty) by trust-region sequential convex programming.
 # Refines the best refine_top candidates after two_step scoring, then softmin among them.
+# Shared settings (factor weights, fields, temperature, scoring threads) come from the
+# one base, FormulationConfig in mps_opt/formulations/base.py (the paper's values);
+# set any of them here to override, e.g.  weights: {collision: 2.0}
 name: scp
 solver: osqp          # QP backend of the convexified subproblems
 smoother: closed_form # the two_step smoothing before the joint refinement
-dt: 0.1
-temperature: 1.0
-weights:
-  motion: 1.0
-  goal: 1.0
-  linear_motion: 1.0
-  velocity_change: 2.0
-  obstacle: 1.0
-  collision: 1.0
-field:
-  length_scale: 1.0
-  width_scale: 1.0
-  cutoff: 3.0
-  road_edge_spacing: 0.5
-  obstacle_neighbors: 8
-  grid_cell: 1.0
-  min_speed: 0.5
 refine_top: 1          # M
 collision_margin: 0.1  # m between boxes
 road_margin: 0.2       # m between a box and a road edge
