@@ -1,6 +1,7 @@
 """Lowering of trajectory problems to backend-neutral QPs.
 
-The smoothing problem (f_M, f_G, f_L, f_A of MISSION.md) of one trajectory is linear least
+The smoothing problem (f_M, f_G, f_L, f_A of MISSION.md, defined once by
+:func:`mps_opt.factors.smooth.axis_operator`) of one trajectory is linear least
 squares ``E(x) = sum_r w_r (J x - b)_r^2`` in the 4F states; as a QP that is
 ``P = 2 J'WJ``, ``q = -2 J'W b``, ``constant = b'Wb`` so that ``0.5 x'Px + q'x + constant``
 is exactly the energy. J and W depend only on (F, weights); b is linear in the anchors,
@@ -19,6 +20,7 @@ import functools
 import numpy as np
 import scipy.sparse as sp
 
+from mps_opt.factors.smooth import axis_operator, row_weights
 from mps_opt.problems import QuadraticProgram, SmoothingProblem, SmoothingWeights
 
 
@@ -29,55 +31,48 @@ def state_index(t: np.ndarray | int, k: np.ndarray | int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=32)
 def smoothing_jacobian(horizon: int, weights: SmoothingWeights) -> tuple[sp.csr_matrix, np.ndarray]:
-    """(J [6F, 4F] sparse, w [6F]) of the smoothing residuals of one trajectory.
+    """(J [6F, 4F] sparse, w [6F]) of the smoothing residuals of one trajectory: the
+    per-axis operator of :func:`mps_opt.factors.smooth.axis_operator` laid out on the
+    interleaved states.
 
     Row blocks per axis d (x then y): f_M (t = 1..F-1), f_G (t = F), f_L (t = 1..F),
     f_A (t = 1..F); 3F rows per axis.
     """
-    F, dt = horizon, weights.dt
-    rows, cols, vals, w = [], [], [], []
-    r = 0
-    for d in range(2):
-        t = np.arange(1, F)  # f_M
-        rows += [r + t - 1]; cols += [state_index(t, d)]; vals += [np.ones(F - 1)]
-        w += [np.full(F - 1, weights.motion)]
-        r += F - 1
-        rows += [np.array([r])]; cols += [state_index(np.array([F]), d)]; vals += [np.ones(1)]
-        w += [np.full(1, weights.goal)]
-        r += 1
-        t = np.arange(1, F + 1)  # f_L: p^t - p^(t-1) - dt v^(t-1)
-        rows += [r + t - 1]; cols += [state_index(t, d)]; vals += [np.ones(F)]
-        t2 = np.arange(2, F + 1)
-        rows += [r + t2 - 1, r + t2 - 1]
-        cols += [state_index(t2 - 1, d), state_index(t2 - 1, d + 2)]
-        vals += [-np.ones(F - 1), -dt * np.ones(F - 1)]
-        w += [np.full(F, weights.linear_motion)]
-        r += F
-        rows += [r + t - 1]; cols += [state_index(t, d + 2)]; vals += [np.ones(F)]  # f_A
-        rows += [r + t2 - 1]; cols += [state_index(t2 - 1, d + 2)]; vals += [-np.ones(F - 1)]
-        w += [np.full(F, weights.velocity_change)]
-        r += F
-    J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(r, 4 * F))
-    return J, np.concatenate(w)
+    F = horizon
+    op = axis_operator(F, weights.dt)
+    r, c = np.nonzero(op.A)
+    vals = op.A[r, c]
+    t = c % F + 1  # per-axis column c is p_t (c < F) or v_t
+    kind = np.where(c < F, 0, 2)
+    rows = np.concatenate([r, r + 3 * F])
+    cols = np.concatenate([state_index(t, kind), state_index(t, kind + 1)])
+    J = sp.csr_matrix((np.concatenate([vals, vals]), (rows, cols)), shape=(6 * F, 4 * F))
+    return J, np.tile(row_weights(F, weights), 2)
+
+
+@functools.lru_cache(maxsize=32)
+def _data_operator(horizon: int, dt: float) -> sp.csr_matrix:
+    """B [3F, F+3] of :func:`~mps_opt.factors.smooth.axis_operator` as CSR (a product
+    touches only its nonzeros, so a non-finite value stays in its own rows)."""
+    return sp.csr_matrix(axis_operator(horizon, dt).B)
 
 
 def smoothing_rhs(anchors: np.ndarray, goals: np.ndarray, current: np.ndarray,
                   dt: float) -> np.ndarray:
-    """b [B..., 6F] of the smoothing residuals, positions local to ``current[..., :2]``."""
+    """b [B..., 6F] of the smoothing residuals (``B d`` per axis, x then y), positions
+    local to ``current[..., :2]``.
+
+    anchors [B..., F, 2], goals [B..., 2], current [B..., 4] (m, m/s)."""
     F = anchors.shape[-2]
-    p0, v0 = current[..., None, :2], current[..., 2:]
-    a = anchors[..., : F - 1, :] - p0  # [B..., F-1, 2]
-    g = goals - current[..., :2]
     batch = anchors.shape[:-2]
-    blocks = []
-    for d in range(2):
-        lin = np.zeros(batch + (F,))
-        lin[..., 0] = dt * v0[..., d]
-        acc = np.zeros(batch + (F,))
-        acc[..., 0] = v0[..., d]
-        blocks += [a[..., d], g[..., d, None], lin, acc]
-    return np.concatenate(blocks, axis=-1)
+    p0 = current[..., None, :2]
+    d = np.zeros(batch + (2, F + 3), np.result_type(anchors, goals, current, np.float64))
+    d[..., : F - 1] = (anchors[..., : F - 1, :] - p0).swapaxes(-1, -2)
+    d[..., F] = goals - current[..., :2]
+    d[..., F + 2] = current[..., 2:]  # p_0 is the local origin: its column stays 0
+    flat = d.reshape(-1, F + 3)
+    b = (_data_operator(F, float(dt)) @ flat.T).T
+    return b.reshape(batch + (6 * F,))
 
 
 def smoothing_energy(states: np.ndarray, anchors: np.ndarray, goals: np.ndarray,

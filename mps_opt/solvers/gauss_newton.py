@@ -22,7 +22,7 @@ from typing import Any, Callable, Literal
 import numpy as np
 from pydantic import Field
 
-from mps_opt.factors.smooth import _key
+from mps_opt.factors.smooth import _as_like, _axis_system, _key, axis_system
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveResult, SolveStatus
 from mps_opt.solvers.closed_form import fill_invalid, finite_rows, statuses_from
 from mps_opt.solvers.registry import SolverConfig
@@ -98,47 +98,48 @@ def gauss_newton(residual: Callable, jacobian: Callable, z0, linalg: LinAlg = NU
 
 
 def _smoothing_functions(problem_arrays, F: int, weights, cat):
-    """Residual r(z) [2B, 3F] and shared Jacobian for the per-axis smoothing problem.
+    """Residual r(z) [2B, 3F] of the per-axis smoothing problem (square-root weights
+    folded in): ``A z - B d`` of :func:`mps_opt.factors.smooth.axis_system`.
 
     problem_arrays: anchors [2B, F], goal [2B], p0 [2B], v0 [2B] (one row per axis of a
-    trajectory); z [2B, 2F] = [p_1..p_F, v_1..v_F].
+    trajectory); z [2B, 2F] = [p_1..p_F, v_1..v_F]. numpy takes a fused form written
+    into one buffer (tests check it against the operator); other libraries the product.
     """
     a, g, p0, v0 = problem_arrays
+    if cat is not np.concatenate:
+        A, B = (_as_like(M, a) for M in axis_system(F, weights))
+        d = cat([a, g[:, None], p0[:, None], v0[:, None]], 1)  # [2B, F + 3]
+        rhs = d @ B.T  # data only: once per solve
+
+        def residual(z):
+            return z @ A.T - rhs
+
+        return residual
     sm, sg, sl, sa = (float(np.sqrt(w)) for w in (weights.motion, weights.goal,
                                                   weights.linear_motion,
                                                   weights.velocity_change))
-    dt = weights.dt
+    buf = np.empty((a.shape[0], 3 * F), a.dtype)
+    sm_, sg_, sl_, sa_ = (a.dtype.type(x) for x in (sm, sg, sl, sa))
+    dt_ = a.dtype.type(weights.dt)
 
     def residual(z):
         p, v = z[:, :F], z[:, F:]
-        pp = cat([p0[:, None], p[:, :-1]], 1)
-        vp = cat([v0[:, None], v[:, :-1]], 1)
-        return cat([sm * (p[:, :-1] - a[:, :-1]), sg * (p[:, -1:] - g[:, None]),
-                    sl * (p - pp - dt * vp), sa * (v - vp)], 1)
-
-    if cat is np.concatenate:  # numpy: write into one buffer, no temporaries
-        buf = np.empty((a.shape[0], 3 * F), a.dtype)
-        sm_, sg_, sl_, sa_ = (a.dtype.type(x) for x in (sm, sg, sl, sa))
-        dt_ = a.dtype.type(dt)
-
-        def residual(z):  # noqa: F811
-            p, v = z[:, :F], z[:, F:]
-            rm, rg = buf[:, :F - 1], buf[:, F - 1]
-            rl, ra = buf[:, F:2 * F], buf[:, 2 * F:]
-            np.subtract(p[:, :-1], a[:, :-1], out=rm)
-            rm *= sm_
-            np.subtract(p[:, -1], g, out=rg)
-            rg *= sg_
-            # f_L: p_t - p_{t-1} - dt v_{t-1}
-            np.subtract(p[:, 1:], p[:, :-1], out=rl[:, 1:])
-            np.subtract(p[:, 0], p0, out=rl[:, 0])
-            rl[:, 1:] -= dt_ * v[:, :-1]
-            rl[:, 0] -= dt_ * v0
-            rl *= sl_
-            np.subtract(v[:, 1:], v[:, :-1], out=ra[:, 1:])
-            np.subtract(v[:, 0], v0, out=ra[:, 0])
-            ra *= sa_
-            return buf
+        rm, rg = buf[:, :F - 1], buf[:, F - 1]
+        rl, ra = buf[:, F:2 * F], buf[:, 2 * F:]
+        np.subtract(p[:, :-1], a[:, :-1], out=rm)
+        rm *= sm_
+        np.subtract(p[:, -1], g, out=rg)
+        rg *= sg_
+        # f_L: p_t - p_{t-1} - dt v_{t-1}
+        np.subtract(p[:, 1:], p[:, :-1], out=rl[:, 1:])
+        np.subtract(p[:, 0], p0, out=rl[:, 0])
+        rl[:, 1:] -= dt_ * v[:, :-1]
+        rl[:, 0] -= dt_ * v0
+        rl *= sl_
+        np.subtract(v[:, 1:], v[:, :-1], out=ra[:, 1:])
+        np.subtract(v[:, 0], v0, out=ra[:, 0])
+        ra *= sa_
+        return buf
 
     return residual
 
@@ -185,8 +186,6 @@ def to_axis_rows(problem: SmoothingProblem, dtype, recenter: bool = True):
 @lru_cache(maxsize=64)
 def shared_step_matrix(key: tuple, damping: float, dtype: str) -> tuple[np.ndarray, np.ndarray]:
     """(J [3F, 2F], J Hinv^T [3F, 2F]) of the smoothing residuals, cached."""
-    from mps_opt.factors.smooth import _axis_system
-
     A, _ = _axis_system(key)
     H = A.T @ A + damping * np.eye(A.shape[1])
     K = A @ np.linalg.inv(H).T
