@@ -144,16 +144,6 @@ def _smoothing_functions(problem_arrays, F: int, weights, cat):
     return residual
 
 
-def initial_guess(problem: SmoothingProblem) -> np.ndarray:
-    """[B..., F, 4]: ``initial`` if given, else the anchors with velocities by finite
-    differences from the current position."""
-    if problem.initial is not None:
-        return np.asarray(problem.initial)
-    a = np.asarray(problem.anchors)
-    prev = np.concatenate([np.asarray(problem.current)[..., None, :2], a[..., :-1, :]], -2)
-    return np.concatenate([a, (a - prev) / problem.weights.dt], -1)
-
-
 def to_axis_rows(problem: SmoothingProblem, dtype, recenter: bool = True):
     """Problem arrays as per-axis rows [2B, ...] (recentered on the current position),
     the initial guess z0 [2B, 2F] and the origin [B, 2]."""
