@@ -21,7 +21,7 @@ from mps_opt.factors.graph import (
     prepare,
     scene_origin,
 )
-from mps_opt.factors.road_edges import RoadEdgeIndex, resample_polyline, road_edge_points
+from mps_opt.map.road_edges import RoadEdgeIndex, resample_polyline, road_edge_points
 from mps_opt.factors.scoring import collision_energy, obstacle_energy
 from mps_opt.factors.smooth import (
     SMOOTH_FACTORS,

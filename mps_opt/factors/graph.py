@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mps_opt.factors.fields import FieldParams, headings_from_velocity
-from mps_opt.factors.road_edges import RoadEdgeIndex, road_edge_points
 from mps_opt.factors.scoring import collision_energy, obstacle_energy
 from mps_opt.factors.smooth import constant_velocity, smoothing_energies
+from mps_opt.map.road_edges import RoadEdgeIndex, point_index
 from mps_opt.problems import SmoothingWeights
 
 FACTOR_TYPES = ("motion", "goal", "linear_motion", "velocity_change", "obstacle", "collision")
@@ -158,25 +158,12 @@ def prepare(history, proposals, dt: float | None = None) -> CandidateBatch:
     return CandidateBatch(origin, cur, h0, present, a, g, usable, length, width, dt)
 
 
-_EDGE_CACHE: dict = {}
-
-
 def edge_index(scenario, origin: np.ndarray, settings: EdgeSettings,
                radius: float) -> RoadEdgeIndex:
-    """The RoadEdgeIndex of a scenario in the frame at ``origin`` (cached: built once per
-    scenario and settings)."""
-    key = (scenario.scenario_id, scenario.source, id(scenario.road_map), tuple(origin),
-           settings, round(radius, 1))
-    hit = _EDGE_CACHE.get(key)
-    # the entry holds its road map: an id() of a freed map can be reused by another one
-    if hit is not None and hit[0] is scenario.road_map:
-        return hit[1]
-    pts = road_edge_points(scenario.road_map, settings.spacing) - origin
-    idx = RoadEdgeIndex.build(pts, settings.cell, settings.neighbors, radius)
-    if len(_EDGE_CACHE) > 16:
-        _EDGE_CACHE.clear()
-    _EDGE_CACHE[key] = (scenario.road_map, idx)
-    return idx
+    """The RoadEdgeIndex of a scenario in the frame at ``origin`` (cached with the road
+    map: built once per map and settings)."""
+    return point_index(scenario.road_map, origin, settings.spacing, settings.cell,
+                       settings.neighbors, radius)
 
 
 @dataclass

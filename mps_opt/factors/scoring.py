@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from mps_opt.factors.fields import FieldParams
-from mps_opt.factors.road_edges import RoadEdgeIndex
+from mps_opt.map.road_edges import RoadEdgeIndex
 
 _CHUNK = 1 << 14  # states per obstacle chunk
 _PAIR_CHUNK = 1 << 15  # (pair, candidate) rows per collision chunk

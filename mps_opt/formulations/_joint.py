@@ -18,7 +18,7 @@ import numpy as np
 from mps_opt.data.types import ObjectType
 from mps_opt.factors.graph import CandidateBatch, prepare
 from mps_opt.formulations._boxes import half_extent, separation
-from mps_opt.formulations._road_edges import road_edge_grid
+from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.formulations.base import Refinement
 from mps_opt.formulations.selection import softmin_draw
 from mps_opt.formulations.two_step import (TwoStep, TwoStepConfig, empty_refinement,

@@ -31,7 +31,7 @@ from mps_opt.data.types import ObjectType
 from mps_opt.factors.graph import CandidateBatch, prepare
 from mps_opt.formulations._constrained import (FAMILIES, constrained_smoothing_qp, family_rows,
                                                select_rows, violations)
-from mps_opt.formulations._road_edges import road_edge_grid
+from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.formulations.base import FormulationConfig, Refinement, _Strict
 from mps_opt.formulations.selection import softmin_draw
 from mps_opt.formulations.two_step import (empty_refinement, scorer_from, selected_world,

@@ -1,10 +1,10 @@
 """Map features: signed distance to the road edge and red-light violations.
 
 Both need "the nearest segment" of many polylines for many query points. The official code
-compares every point with every (padded) segment; here a KD-tree proposes the k nearest
-segments by a reference point and a bound certifies that no other segment can be closer
-(segments too long for the bound are always compared; uncertified queries fall back to all
-segments). Ties go to the lowest segment index, as with the official argmin.
+compares every point with every (padded) segment; here the shared road-edge index's
+:func:`~mps_opt.map.road_edges.nearest_segment` gives the same answer (a KD-tree proposes
+the k nearest segments and a bound certifies that no other segment can be closer; ties go
+to the lowest segment index, as with the official argmin).
 """
 
 from __future__ import annotations
@@ -12,16 +12,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from mps_opt.map.road_edges import nearest_segment
 
 EXTREMELY_LARGE_DISTANCE = 1e10
 OFFROAD_DISTANCE_THRESHOLD = 0.0
 Z_STRETCH = 3.0
 CYCLIC_TOLERANCE_M2 = 1.0
-LONG_SEGMENT = 1.5  # m; segments longer than this are compared exhaustively
-KNN = (8, 32, 128, 512)  # candidate counts tried before comparing all segments
-QUERY_BLOCK = 4096
-OUTER_BLOCK = 32768
 
 
 def _cross(a, b):
@@ -35,73 +32,6 @@ def _dot(a, b):
 def _safe_div(a, b):
     """a / b, 0 where b == 0 (TensorFlow's divide_no_nan)."""
     return np.divide(a, b, out=np.zeros(np.broadcast(a, b).shape), where=b != 0)
-
-
-def nearest_segment(queries: np.ndarray, refs: np.ndarray, lb_offset: np.ndarray,
-                    distance) -> np.ndarray:
-    """Index of the segment minimising ``distance(qi, cand)`` for each query.
-
-    queries: [P, D]; refs: [M, D] one reference point per segment; ``distance(qi, cand)``
-    takes query indices [p] and candidate segment indices [p, c] and returns [p, c]; it
-    must satisfy distance(q, s) >= |q - refs[s]| - lb_offset[s]. Ties go to the lowest
-    index. Returns [P] int64. Queries are processed in blocks (bounded memory).
-    """
-    if len(refs) == 0:
-        raise ValueError("no segments")
-    tree = cKDTree(refs[lb_offset <= LONG_SEGMENT]) if (lb_offset <= LONG_SEGMENT).any() else None
-    out = np.empty(len(queries), dtype=np.int64)
-    for q0 in range(0, len(queries), OUTER_BLOCK):
-        q1 = min(len(queries), q0 + OUTER_BLOCK)
-        out[q0:q1] = _nearest_block(queries, np.arange(q0, q1), refs, lb_offset, distance,
-                                    tree)
-    return out
-
-
-def _nearest_block(queries, block, refs, lb_offset, distance, tree) -> np.ndarray:
-    P, M = len(block), len(refs)
-    long_ = np.flatnonzero(lb_offset > LONG_SEGMENT)
-    short = np.flatnonzero(lb_offset <= LONG_SEGMENT)
-    best_d = np.full(P, np.inf)
-    best_i = np.full(P, M, dtype=np.int64)
-
-    def consider(qi, cand):  # qi [p] block rows, cand [p, c] segment indices, ascending
-        d = distance(block[qi], cand)
-        j = d.argmin(axis=1)
-        rows = np.arange(len(qi))
-        dj, ij = d[rows, j], cand[rows, j]
-        better = (dj < best_d[qi]) | ((dj == best_d[qi]) & (ij < best_i[qi]))
-        best_d[qi[better]] = dj[better]
-        best_i[qi[better]] = ij[better]
-
-    if len(long_):
-        step = max(1, QUERY_BLOCK * 16 // len(long_))
-        for q0 in range(0, P, step):
-            qi = np.arange(q0, min(P, q0 + step))
-            consider(qi, np.broadcast_to(long_, (len(qi), len(long_))))
-    if len(short):
-        off_max = lb_offset[short].max()
-        todo = np.arange(P)
-        for k in KNN:
-            if len(todo) == 0:
-                break
-            k = min(k, len(short))
-            dk, ik = tree.query(queries[block[todo]], k=k)
-            dk, ik = dk.reshape(len(todo), k), ik.reshape(len(todo), k)
-            cand = np.sort(short[ik], axis=1)
-            step = max(1, QUERY_BLOCK * 16 // k)
-            for q0 in range(0, len(todo), step):
-                consider(todo[q0:q0 + step], cand[q0:q0 + step])
-            if k == len(short):
-                todo = todo[:0]
-                break
-            # Certified when every short segment beyond the k nearest references is
-            # provably farther: |q - ref| - offset > best for every offset <= off_max.
-            todo = todo[dk[:, -1] - off_max <= best_d[todo]]
-        step = max(1, QUERY_BLOCK * 16 // len(short))
-        for q0 in range(0, len(todo), step):
-            qi = todo[q0:q0 + step]
-            consider(qi, np.broadcast_to(short, (len(qi), len(short))))
-    return best_i
 
 
 @dataclass(frozen=True)

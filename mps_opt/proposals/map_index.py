@@ -2,30 +2,25 @@
 
 :func:`map_index` returns a :class:`MapIndex` for a scenario: lane polylines with arc
 length and unit tangents, a KD-tree over all lane points, lane successors as indices,
-road-edge segments with a KD-tree for the off-road test, and a cache of successor routes.
-The cache is keyed by scenario id and source and checks the road map's identity, so a
-different scenario with the same id never gets a stale entry.
+the road-edge segments of the shared index (:mod:`mps_opt.map.road_edges`) for the
+off-road test, and a cache of successor routes. The index is cached with the road map
+(:func:`~mps_opt.map.road_edges.per_map`), so no other map ever gets a stale entry.
 
 All positions are meters in the scenario's world frame (x, y only).
 """
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from mps_opt.data.types import RoadMap, Scenario
-from mps_opt.spatial import segment_steps
+from mps_opt.map.road_edges import EdgeSegments, edge_segments, per_map
 
 MPH_TO_MPS = 0.44704
-_CACHE_SIZE = 8
 GRID_STEP = 0.5  # m, arc-length spacing of Route.grid
-_cache: "OrderedDict[tuple, MapIndex]" = OrderedDict()
-_lock = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -72,10 +67,7 @@ class MapIndex:
     pt_tangent: np.ndarray               # [Ptot, 2] unit tangent
     lane_tree: cKDTree | None
     stop_signs_by_lane: dict[int, list[np.ndarray]]  # lane index -> stop sign xy
-    edge_start: np.ndarray               # [S, 2] road-edge segment starts
-    edge_end: np.ndarray                 # [S, 2]
-    edge_tree: cKDTree | None            # over points densified along the segments
-    edge_sample_segment: np.ndarray      # [Q] segment index of each densified point
+    edges: EdgeSegments                  # road-edge segments (the shared index)
     routes: list[Route] = field(default_factory=list)
     stop_projection: dict[tuple, float] = field(default_factory=dict)  # (route, x, y) -> s
     _route_of_lanes: dict[tuple[int, ...], int] = field(default_factory=dict)
@@ -149,31 +141,9 @@ class MapIndex:
 
     # ---------------------------------------------------------------- offroad
     def offroad(self, xy: np.ndarray) -> np.ndarray:
-        """[...] bool: the point lies on the off-road side of its nearest road-edge
-        segment. WOMD road edges keep the road on their left (port) side, so a point is
-        off-road when the cross product (end - start) x (point - start) is negative.
-        Points with no road edge within 50 m count as on-road. Simple test: no altitude,
-        no convexity handling at polyline vertices."""
-        shape = xy.shape[:-1]
-        q = xy.reshape(-1, 2)
-        if self.edge_tree is None or len(q) == 0:
-            return np.zeros(shape, dtype=bool)
-        kq = min(4, len(self.edge_sample_segment))
-        _, nn = self.edge_tree.query(q, k=kq, distance_upper_bound=50.0)
-        nn = nn.reshape(len(q), kq)
-        found = nn < len(self.edge_sample_segment)
-        seg = self.edge_sample_segment[np.where(found, nn, 0)]       # [Q, k]
-        a, b = self.edge_start[seg], self.edge_end[seg]
-        ab = b - a
-        ap = q[:, None] - a
-        t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
-        d = np.linalg.norm(ap - ab * t[..., None], axis=-1)
-        d = np.where(found, d, np.inf)
-        best = np.argmin(d, axis=1)
-        rows = np.arange(len(q))
-        cross = ab[rows, best, 0] * ap[rows, best, 1] - ab[rows, best, 1] * ap[rows, best, 0]
-        off = (cross < 0) & found[rows, best]
-        return off.reshape(shape)
+        """[...] bool: off the road side of the nearest road-edge segment (see
+        :meth:`mps_opt.map.road_edges.EdgeSegments.offroad`)."""
+        return self.edges.offroad(xy)
 
 
 def _arc(xy: np.ndarray) -> np.ndarray:
@@ -229,46 +199,20 @@ def build_map_index(road_map: RoadMap) -> MapIndex:
         for lid in sign.lanes:
             if lid in id2i:
                 stops.setdefault(id2i[lid], []).append(np.asarray(sign.position)[:2])
-    starts, ends = [], []
-    for e in road_map.road_edges:
-        p = np.asarray(e.points)[:, :2]
-        if len(p) >= 2:
-            starts.append(p[:-1])
-            ends.append(p[1:])
-    if starts:
-        es, ee = np.concatenate(starts), np.concatenate(ends)
-        seg_len = np.linalg.norm(ee - es, axis=1)
-        n_sub = segment_steps(seg_len, 1.0)
-        seg_of = np.repeat(np.arange(len(es)), n_sub)
-        frac = (np.arange(n_sub.sum()) - np.repeat(np.cumsum(n_sub) - n_sub, n_sub) + 0.5)
-        frac = frac / np.repeat(n_sub, n_sub)
-        samples = es[seg_of] + (ee - es)[seg_of] * frac[:, None]
-        etree = cKDTree(samples)
-    else:
-        es = ee = np.zeros((0, 2))
-        seg_of, etree = np.zeros(0, np.int64), None
+    edges = edge_segments(road_map)
+    edges.sample_tree()  # built with the rest (the off-road test's KD-tree)
     return MapIndex(
         road_map=road_map, lane_ids=ids, lane_id_to_index=id2i, lane_points=pts,
         lane_s=s_list, lane_length=length,
         lane_speed_limit=np.array([ln.speed_limit_mph * MPH_TO_MPS for ln in lanes]),
         lane_type=np.array([ln.lane_type for ln in lanes], dtype=np.int64),
         lane_exits=exits, pt_xy=pt_xy, pt_lane=pt_lane, pt_s=pt_s, pt_tangent=pt_tan,
-        lane_tree=tree, stop_signs_by_lane=stops, edge_start=es, edge_end=ee,
-        edge_tree=etree, edge_sample_segment=seg_of,
+        lane_tree=tree, stop_signs_by_lane=stops, edges=edges,
     )
 
 
 def map_index(scenario: Scenario) -> MapIndex:
-    """The cached :class:`MapIndex` of a scenario (built on first use, LRU of 8)."""
-    key = (scenario.scenario_id, scenario.source, id(scenario.road_map))
-    with _lock:
-        hit = _cache.get(key)
-        if hit is not None and hit.road_map is scenario.road_map:
-            _cache.move_to_end(key)
-            return hit
-    built = build_map_index(scenario.road_map)
-    with _lock:
-        _cache[key] = built
-        while len(_cache) > _CACHE_SIZE:
-            _cache.popitem(last=False)
-    return built
+    """The cached :class:`MapIndex` of a scenario (built on first use, kept with its road
+    map)."""
+    return per_map(scenario.road_map, ("proposal_map_index",),
+                   lambda: build_map_index(scenario.road_map))

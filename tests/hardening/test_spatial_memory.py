@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mps_opt.factors import FieldParams, RoadEdgeIndex, gaussian_field, obstacle_energy
-from mps_opt.formulations._road_edges import road_edge_grid
+from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.spatial import MAX_RESAMPLED_SEGMENT, STRIDE, OccupiedCells, segment_steps
 
 from .scenes import FAR, real, with_far_road_edge
@@ -98,7 +98,7 @@ def test_far_map_runs_in_bounded_memory(tmp_path):
         from mps_opt.data import load_scenario
         from mps_opt.metrics import compute_metrics
         from mps_opt.proposals.map_index import build_map_index
-        from mps_opt.formulations._road_edges import road_edge_grid
+        from mps_opt.map.road_edges import road_edge_grid
         from mps_opt.sim.config import resolve_run_config
         from mps_opt.sim.loop import Simulator
         sc = load_scenario({str(path)!r})
