@@ -78,18 +78,3 @@ def gaussian_field(points, center, heading, sigma_l, sigma_w, cutoff: float = 3.
     """[..., P] field values G(q) of the module docstring (reference implementation)."""
     m2 = mahalanobis_sq(points, center, heading, sigma_l, sigma_w)
     return np.where(m2 < cutoff * cutoff, np.exp(-0.5 * m2), 0.0)
-
-
-def headings_from_velocity(velocity, heading0, min_speed: float = 0.5) -> np.ndarray:
-    """[..., F] headings of states with velocity [..., F, 2]: the velocity direction,
-    held from the previous step (from heading0 [...] before the first) when the speed is
-    below ``min_speed``. Wrapped to [-pi, pi]."""
-    v = np.asarray(velocity)
-    F = v.shape[-2]
-    raw = np.arctan2(v[..., 1], v[..., 0])
-    fast = (v[..., 0] ** 2 + v[..., 1] ** 2) >= min_speed * min_speed
-    idx = np.where(fast, np.arange(F), -1)
-    idx = np.maximum.accumulate(idx, axis=-1)  # last fast step so far (forward fill)
-    held = np.take_along_axis(raw, np.maximum(idx, 0), axis=-1)
-    h0 = np.broadcast_to(np.asarray(heading0, dtype=raw.dtype)[..., None], raw.shape)
-    return np.where(idx >= 0, held, h0)

@@ -20,9 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mps_opt.factors.fields import FieldParams, headings_from_velocity
+from mps_opt.factors.fields import FieldParams
 from mps_opt.factors.scoring import collision_energy, obstacle_energy
-from mps_opt.factors.smooth import constant_velocity, smoothing_energies
+from mps_opt.factors.smooth import smoothing_energies
+from mps_opt.kinematics import constant_velocity, finite_difference_states, heading_from_velocity
 from mps_opt.map.road_edges import RoadEdgeIndex, point_index
 from mps_opt.problems import SmoothingWeights
 
@@ -102,10 +103,7 @@ class CandidateBatch:
     def finite_difference_states(self) -> np.ndarray:
         """[K, J, N, F, 4] the anchors as states, velocities by finite differences from
         the current position (float32 frame)."""
-        a = self.anchors
-        prev = np.concatenate([self.current[:, None, :, None, :2].astype(a.dtype)
-                               .repeat(a.shape[1], 1), a[..., :-1, :]], -2)
-        return np.concatenate([a, (a - prev) * np.float32(1.0 / self.dt)], -1)
+        return finite_difference_states(self.anchors, self.current[:, None, :, :2], self.dt)
 
 
 def scene_origin(scenario) -> np.ndarray:
@@ -187,7 +185,7 @@ class Scorer:
         """[K, J, N, F] headings from the velocity direction, held when slow."""
         K, J, N, F = batch.shape
         h0 = np.broadcast_to(batch.heading0[:, None], (K, J, N))
-        return headings_from_velocity(states[..., 2:], h0, self.fields.min_speed
+        return heading_from_velocity(states[..., 2:], h0, self.fields.min_speed
                                       ).astype(np.float32)
 
     def _smooth(self, states, batch, ks: slice) -> dict:

@@ -197,11 +197,3 @@ def axis_map(F: int, weights: SmoothingWeights) -> np.ndarray:
     """The optimum as a fixed linear map of the data, per axis: z = M d, M [2F, F+3]
     (float64, cached per (F, weights))."""
     return _axis_map(_key(F, weights))
-
-
-def constant_velocity(current: np.ndarray, F: int, dt: float) -> np.ndarray:
-    """[..., F, 4] states rolled out from current [..., 4] at constant velocity."""
-    t = (np.arange(1, F + 1, dtype=current.dtype) * dt)[:, None]
-    xy = current[..., None, :2] + t * current[..., None, 2:]
-    v = np.broadcast_to(current[..., None, 2:], xy.shape)
-    return np.concatenate([xy, v], -1)

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.kinematics import heading_from_velocity
 from mps_opt.formulations._boxes import half_extent, separation
 from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
 from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
@@ -119,7 +119,7 @@ def _headings(X, scene, min_speed):
     merit discontinuous), else from X's velocities."""
     if scene.heading is not None:
         return scene.heading
-    return headings_from_velocity(X[..., 2:], scene.heading0, min_speed)
+    return heading_from_velocity(X[..., 2:], scene.heading0, min_speed)
 
 
 def _pair_need(i, j, t, scene: CandidateScene, s: SCPSettings) -> np.ndarray:
@@ -356,7 +356,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     f0 = v0 = None
     for _round in range(1 if fixed else max(1, s.heading_rounds)):
         sc = scene if fixed else dataclasses.replace(
-            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+            scene, heading=heading_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
         sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
         f_r, v_r = merit(X, sc, weights, s)
         if f0 is None:
@@ -372,7 +372,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             break
     if not fixed:  # report the merit with the headings the result will be given
         sc = dataclasses.replace(
-            scene, heading=headings_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
+            scene, heading=heading_from_velocity(X[..., 2:], scene.heading0, s.min_speed))
         sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
         f, v = merit(X, sc, weights, s)
     if accepted == 0 and not status.ok:

@@ -39,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from pydantic import Field
 
-from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.kinematics import heading_from_velocity
 from mps_opt.factors.graph import FACTOR_TYPES, CandidateBatch, prepare
 from mps_opt.factors.pairwise import pair_tables
 from mps_opt.factors.scoring import obstacle_energy
@@ -187,7 +187,7 @@ class Factorized(TwoStep):
         scorer = self.scorer
         K, M, N, F, _ = su.shape
         h0 = np.broadcast_to(batch.heading0[:, None], (K, M, N))
-        h = headings_from_velocity(su[..., 2:], h0, scorer.fields.min_speed).astype(np.float32)
+        h = heading_from_velocity(su[..., 2:], h0, scorer.fields.min_speed).astype(np.float32)
         xy = su[..., :2]
         index = scorer.road_index(batch, scenario)
         secs = {}

@@ -68,7 +68,7 @@ def per_map(road_map, key: tuple, build: Callable[[], Any]) -> Any:
     with _lock:
         hit = _maps.get(mid)
         if hit is None or hit[0]() is not road_map:
-            ref = weakref.ref(road_map, lambda r, mid=mid: _forget(mid, r))
+            ref = weakref.ref(road_map, lambda r, mid=mid, forget=_forget: forget(mid, r))
             hit = _maps[mid] = (ref, {})
         _maps.move_to_end(mid)
         while len(_maps) > MAPS_KEPT:

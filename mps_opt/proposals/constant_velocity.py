@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mps_opt.kinematics import constant_velocity_positions
 from mps_opt.proposals.base import ProposalSet
 from mps_opt.scene import SceneHistory
 
@@ -24,10 +25,7 @@ def constant_velocity_anchors(xy: np.ndarray, speed: np.ndarray, direction: np.n
                               horizon: int, dt: float) -> np.ndarray:
     """[..., F, 2] straight-line anchors: xy [..., 2] + speed [...] * direction [..., 2]
     (unit) * t, t = dt * (1..F)."""
-    t = dt * np.arange(1, horizon + 1)
-    out = (speed[..., None] * direction)[..., None, :] * t[:, None]  # one large allocation
-    out += xy[..., None, :]
-    return out
+    return constant_velocity_positions(xy, speed[..., None] * direction, horizon, dt)
 
 
 def current_direction(history: SceneHistory, min_speed: float = 0.2) -> tuple[np.ndarray, np.ndarray]:

@@ -24,6 +24,7 @@ import numpy as np
 
 from mps_opt.data.agents import sim_agent_indices
 from mps_opt.data.types import Scenario
+from mps_opt.kinematics import constant_velocity, finite_difference_states, heading_from_velocity
 from mps_opt.rollouts import Rollouts
 from mps_opt.scene import SceneHistory, initial_history
 from mps_opt.sim.config import RunConfig
@@ -72,19 +73,6 @@ def rollout_groups(num_rollouts: int, group: int) -> list[range]:
     return [range(s, min(s + size, num_rollouts)) for s in range(0, num_rollouts, size)]
 
 
-def heading_from_velocity(velocity: np.ndarray, previous: np.ndarray, min_speed: float) -> np.ndarray:
-    """Headings of consecutive steps. velocity: [..., T, 2]; previous: [...] the heading
-    before the first step. The heading is the velocity direction, held when slow."""
-    speed = np.linalg.norm(velocity, axis=-1)
-    raw = np.arctan2(velocity[..., 1], velocity[..., 0])
-    out = np.empty(speed.shape)
-    h = previous
-    for t in range(speed.shape[-1]):  # a few steps; vectorized over rollouts and agents
-        h = np.where(speed[..., t] >= min_speed, raw[..., t], h)
-        out[..., t] = h
-    return out
-
-
 def _append(history: SceneHistory, states: np.ndarray, heading: np.ndarray) -> SceneHistory:
     """Append r executed steps. states: [K, N, r, 4]; heading: [K, N, r]."""
     r = states.shape[2]
@@ -99,11 +87,7 @@ def _append(history: SceneHistory, states: np.ndarray, heading: np.ndarray) -> S
 
 def _constant_velocity(history: SceneHistory, r: int) -> np.ndarray:
     """[K, N, r, 4] constant-velocity continuation of the current state."""
-    s0 = history.current_state
-    t = np.arange(1, r + 1, dtype=float)[None, None, :, None] * history.dt
-    xy = s0[:, :, None, :2] + t * s0[:, :, None, 2:]
-    v = np.broadcast_to(s0[:, :, None, 2:], xy.shape)
-    return np.concatenate([xy, v], axis=-1)
+    return constant_velocity(history.current_state, r, history.dt)
 
 
 def _anchor_states(history: SceneHistory, proposals, r: int) -> np.ndarray:
@@ -112,9 +96,8 @@ def _anchor_states(history: SceneHistory, proposals, r: int) -> np.ndarray:
     j = np.argmax(valid, axis=1)  # [K, N]: first valid candidate per agent
     k_idx, n_idx = np.meshgrid(np.arange(valid.shape[0]), np.arange(valid.shape[2]), indexing="ij")
     anchors = proposals.anchors[k_idx, j, n_idx, :r]  # [K, N, r, 2]
-    prev = np.concatenate([history.xy[:, :, -1:, :], anchors[:, :, :-1]], axis=2)
-    v = (anchors - prev) / history.dt
-    out = np.concatenate([anchors, v], axis=-1)
+    out = finite_difference_states(np.asarray(anchors, np.float64), history.xy[:, :, -1, :],
+                                   history.dt)
     usable = valid[k_idx, j, n_idx]
     return np.where(usable[..., None, None], out, _constant_velocity(history, r))
 

@@ -19,7 +19,8 @@ from typing import Literal
 
 import numpy as np
 
-from mps_opt.factors.smooth import _key, constant_velocity
+from mps_opt.factors.smooth import _key
+from mps_opt.kinematics import constant_velocity
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveResult, SolveStatus
 from mps_opt.solvers.registry import SolverConfig
 

@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import Field
 
 from mps_opt.factors.smooth import _as_like, _axis_system, _key, axis_system
+from mps_opt.kinematics import finite_difference_velocity
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveResult, SolveStatus
 from mps_opt.solvers.closed_form import fill_invalid, finite_rows, statuses_from
 from mps_opt.solvers.registry import SolverConfig
@@ -166,9 +167,8 @@ def to_axis_rows(problem: SmoothingProblem, dtype, recenter: bool = True):
         z0[:, :, 1] = ini[..., 2:].transpose(0, 2, 1)
     else:  # anchors, velocities by finite differences from the current position
         z0[:, :, 0] = a
-        np.subtract(a[:, :, 1:], a[:, :, :-1], out=z0[:, :, 1, 1:])
-        np.subtract(a[:, :, 0], p0, out=z0[:, :, 1, 0])
-        z0[:, :, 1] *= np.dtype(dtype).type(1.0 / problem.weights.dt)
+        finite_difference_velocity(a.swapaxes(1, 2), p0, problem.weights.dt,
+                                   out=z0[:, :, 1].swapaxes(1, 2))
     rows = (a.reshape(2 * B, F), g.reshape(2 * B), p0.reshape(2 * B), v0.reshape(2 * B))
     return rows, z0.reshape(2 * B, 2 * F), origin
 

@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import Field
 
 from mps_opt.factors.smooth import _axis_map, _axis_system, _key
+from mps_opt.kinematics import finite_difference_velocity
 from mps_opt.problems import ProblemClass, SmoothingProblem, SolveResult, SolveStatus
 from mps_opt.solvers.closed_form import fill_invalid, statuses_from
 from mps_opt.solvers.gauss_newton import LinAlg, _smoothing_functions, gauss_newton
@@ -177,8 +178,8 @@ class GaussNewtonTorchBackend(_TorchBase):
                 zv = t.where(ok[:, None, None], zv, 0)
             else:  # anchors, finite-difference velocities from the current position
                 zp = a.transpose(1, 2)
-                prev = t.cat([p0[:, :, None], zp[:, :, :-1]], -1)
-                zv = (zp - prev) / problem.weights.dt
+                zv = finite_difference_velocity(a, p0, problem.weights.dt,
+                                                cat=t.cat).transpose(1, 2)
             z0 = t.stack([zp, zv], 2).reshape(2 * B, 2 * F)
             rows = (a.transpose(1, 2).reshape(2 * B, F), g.reshape(2 * B), p0.reshape(2 * B),
                     v0.reshape(2 * B))

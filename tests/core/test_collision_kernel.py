@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.kinematics import heading_from_velocity
 from mps_opt.factors.graph import prepare
 from mps_opt.factors.scoring import collision_energy, collision_energy_reference
 from mps_opt.formulations.registry import load_formulation
@@ -19,7 +19,7 @@ def _smoothed_candidates(history, seed):
     batch = prepare(history, proposals, 0.1)
     states = np.asarray(f.smooth(batch).solution)
     K, J, N, F = batch.shape
-    h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
+    h = heading_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
                                0.5).astype(np.float32)
     return f, batch, states, h
 

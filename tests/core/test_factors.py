@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mps_opt.factors import (FieldParams, RoadEdgeIndex, box_points, collision_energy,
-                             gaussian_field, headings_from_velocity, obstacle_energy,
+                             gaussian_field, heading_from_velocity, obstacle_energy,
                              resample_polyline, smoothing_energies)
 from mps_opt.factors.fields import mahalanobis_sq
 from mps_opt.problems import SmoothingWeights
@@ -223,7 +223,7 @@ def test_resampled_polyline_keeps_ends_and_spacing(pts, spacing):
 
 def test_headings_follow_velocity_and_hold_when_slow():
     v = np.array([[1.0, 0.0], [0.0, 0.1], [0.0, 2.0], [0.0, 0.0]])
-    h = headings_from_velocity(v, 0.7, min_speed=0.5)
+    h = heading_from_velocity(v, 0.7, min_speed=0.5)
     np.testing.assert_allclose(h, [0.0, 0.0, np.pi / 2, np.pi / 2])
-    h = headings_from_velocity(np.zeros((3, 2)), -2.0, min_speed=0.5)
+    h = heading_from_velocity(np.zeros((3, 2)), -2.0, min_speed=0.5)
     np.testing.assert_allclose(h, [-2.0, -2.0, -2.0])

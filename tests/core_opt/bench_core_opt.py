@@ -20,7 +20,7 @@ import numpy as np
 
 from mps_opt.data.agents import sim_agent_indices
 from mps_opt.data.loading import load_scenario
-from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.kinematics import heading_from_velocity
 from mps_opt.factors.graph import prepare
 from mps_opt.formulations._boxes import count_overlaps
 from mps_opt.problems import SmoothingProblem
@@ -82,7 +82,7 @@ def joint(kind: str, K: int):
         n = []
         for k in range(K):
             tr = ref.trajectory[k]
-            h = headings_from_velocity(tr[..., 2:], hist.current_heading[k], 0.5)
+            h = heading_from_velocity(tr[..., 2:], hist.current_heading[k], 0.5)
             n.append(count_overlaps(tr[..., :2], h, hist.length, hist.width))
         return n
 

@@ -125,7 +125,7 @@ def _smoothed(formulation, history, proposals):
 def test_pair_tables_sum_to_the_joint_collision_energy(real_scenario):
     """For every joint sample j, the tables at j's candidates sum to collision_energy."""
     from mps_opt.data.agents import sim_agent_indices
-    from mps_opt.factors.fields import headings_from_velocity
+    from mps_opt.kinematics import heading_from_velocity
     from mps_opt.proposals.registry import build_proposal
     from mps_opt.scene import initial_history
 
@@ -135,7 +135,7 @@ def test_pair_tables_sum_to_the_joint_collision_energy(real_scenario):
     batch, states = _smoothed(f, history, proposals)
     K, J, N, F = batch.shape
     fields = f.scorer.fields
-    h = headings_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
+    h = heading_from_velocity(states[..., 2:], np.broadcast_to(batch.heading0[:, None], (K, J, N)),
                                fields.min_speed).astype(np.float32)
     joint = collision_energy(states[..., :2], h, batch.length, batch.width, fields,
                              batch.present).sum(-1)  # [K, J]

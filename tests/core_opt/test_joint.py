@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mps_opt.factors.fields import headings_from_velocity
+from mps_opt.kinematics import heading_from_velocity
 from mps_opt.factors.graph import prepare
 from mps_opt.formulations._boxes import count_overlaps, separation
 from mps_opt.formulations.base import FactorWeightsConfig, FieldConfig
@@ -42,7 +42,7 @@ def _road_scene():
 
 def _overlaps(ref, hist):
     tr = ref.trajectory[0]
-    h = headings_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
+    h = heading_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
     return count_overlaps(tr[..., :2], h, hist.length, hist.width)
 
 
@@ -241,7 +241,7 @@ def test_scp_real_scene_leaves_only_logged_overlaps():
     out = form.refine(hist, props, np.random.default_rng(0))
     assert out.fallbacks == 0 and form.last_info[0]["iterations"] <= 15
     tr = out.trajectory[0]
-    h = headings_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
+    h = heading_from_velocity(tr[..., 2:], hist.current_heading[0], 0.5)
     i, j, t, _ = overlapping_pairs(tr[..., :2], h, hist.length, hist.width)
     logged = overlapping_now(prepare(hist, props, 0.1), 0)
     assert all((a, b) in logged for a, b in zip(i.tolist(), j.tolist()))

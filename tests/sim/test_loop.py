@@ -12,7 +12,8 @@ from mps_opt.problems import ProblemClass
 from mps_opt.proposals.base import ProposalSet
 from mps_opt.rollouts import validate_rollouts
 from mps_opt.sim.config import resolve_run_config
-from mps_opt.sim.loop import Simulator, heading_from_velocity, rollout_groups
+from mps_opt.kinematics import heading_from_velocity
+from mps_opt.sim.loop import Simulator, rollout_groups
 
 
 class NoisyCV:
