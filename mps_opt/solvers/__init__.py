@@ -9,7 +9,9 @@ from mps_opt.solvers.registry import (
     build_backend,
     check_supports,
     get_backend,
+    problem_classes,
 )
 
 __all__ = ["BackendSpec", "SolverConfig", "all_backends", "available_backends",
-           "backends_for", "build_backend", "check_supports", "get_backend"]
+           "backends_for", "build_backend", "check_supports", "get_backend",
+           "problem_classes"]

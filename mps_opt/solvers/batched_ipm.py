@@ -412,7 +412,7 @@ class BatchedIpmBackend(QPBackendBase):
     Config = BatchedIpmConfig
 
     def __init__(self, config: BatchedIpmConfig | None = None, **options):
-        self.config = (config or BatchedIpmConfig()).model_copy(update=options)
+        self.config = (config or BatchedIpmConfig()).with_options(options)
         self._fallback = None
 
     def _fallback_backend(self):
@@ -429,7 +429,7 @@ class BatchedIpmBackend(QPBackendBase):
         return self._fallback or None
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         batch = qp.batch_shape
         B = int(np.prod(batch)) if batch else 1

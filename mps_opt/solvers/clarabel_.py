@@ -124,10 +124,10 @@ class ClarabelBackend(QPBackendBase):
     def __init__(self, config: ClarabelConfig | None = None, **options):
         import clarabel  # noqa: F401
 
-        self.config = (config or ClarabelConfig()).model_copy(update=options)
+        self.config = (config or ClarabelConfig()).with_options(options)
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         res = solve_qp_batched(qp, lambda: _ClarabelItemSolver(qp, cfg), cfg.threads, self.name)
         return res.replace(seconds=time.perf_counter() - t0)

@@ -137,15 +137,17 @@ class ClosedFormBackend:
     Config = ClosedFormConfig
     problem_classes = frozenset({ProblemClass.LEAST_SQUARES})
 
-    def __init__(self, config: ClosedFormConfig | None = None):
-        self.config = config or ClosedFormConfig()
+    def __init__(self, config: ClosedFormConfig | None = None, **options):
+        self.config = (config or ClosedFormConfig()).with_options(options)
         self.name = self.config.name
 
     def solve(self, problem: SmoothingProblem, **kw) -> SolveResult:
+        """``kw``: fields of :class:`ClosedFormConfig` for this call."""
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         try:
             ok = finite_rows(problem)
-            sol = closed_form_solve(problem, self.config.dtype, self.config.recenter)
+            sol = closed_form_solve(problem, cfg.dtype, cfg.recenter)
             fill_invalid(sol, problem, ok)
         except (ValueError, FloatingPointError, np.linalg.LinAlgError) as e:
             # shapes we cannot interpret: a status, not an exception mid-rollout

@@ -153,14 +153,14 @@ class CvxpyBackend(QPBackendBase):
     def __init__(self, config: CvxpyConfig | None = None, **options):
         import cvxpy as cp
 
-        self.config = (config or CvxpyConfig()).model_copy(update=options)
+        self.config = (config or CvxpyConfig()).with_options(options)
         installed = cp.installed_solvers()
         if self.config.solver.upper() not in installed:
             raise BackendUnavailable(f"cvxpy solver {self.config.solver!r} is not installed; "
                                      f"installed: {', '.join(installed)}")
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         res = solve_qp_batched(qp, lambda: _CvxpyItemSolver(qp, cfg), cfg.threads, self.name)
         extras = dict(res.extras, solver=cfg.solver.upper())

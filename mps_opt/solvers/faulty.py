@@ -45,9 +45,12 @@ class FaultyBackend:
 
     name = "faulty"
     Config = FaultyConfig
+    # the class declares none: an instance solves what its inner backend solves (set in
+    # __init__), so the registry never lists faulty as capable of anything by itself
+    problem_classes: frozenset = frozenset()
 
     def __init__(self, config: FaultyConfig | None = None, **options):
-        self.config = (config or FaultyConfig()).model_copy(update=options)
+        self.config = (config or FaultyConfig()).with_options(options)
         if self.config.inner == "faulty":
             from mps_opt.errors import ConfigError
 
@@ -59,6 +62,7 @@ class FaultyBackend:
         return getattr(self.__dict__["inner"], item)
 
     def solve(self, problem, **kw) -> SolveResult:
+        """``kw``: per-call options of the inner backend (validated by it)."""
         res = self.inner.solve(problem, **kw)
         cfg = self.config
         x = np.array(res.solution, dtype=np.float64, copy=True)

@@ -208,13 +208,14 @@ class GaussNewtonBackend:
     Config = GaussNewtonConfig
     problem_classes = frozenset({ProblemClass.LEAST_SQUARES})
 
-    def __init__(self, config: GaussNewtonConfig | None = None):
-        self.config = config or GaussNewtonConfig()
+    def __init__(self, config: GaussNewtonConfig | None = None, **options):
+        self.config = (config or GaussNewtonConfig()).with_options(options)
         self.name = self.config.name
 
     def solve(self, problem: SmoothingProblem, **kw) -> SolveResult:
+        """``kw``: fields of :class:`GaussNewtonConfig` for this call."""
         t0 = time.perf_counter()
-        c = self.config
+        c = self.config.with_options(kw)
         F = problem.horizon
         ok = finite_rows(problem)
         rows, z0, origin = to_axis_rows(problem, c.dtype)

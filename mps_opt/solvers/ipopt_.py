@@ -120,7 +120,7 @@ class IpoptBackend(QPBackendBase):
     def __init__(self, config: IpoptConfig | None = None, **options):
         import casadi  # noqa: F401
 
-        self.config = (config or IpoptConfig()).model_copy(update=options)
+        self.config = (config or IpoptConfig()).with_options(options)
         self._nlp_cache: dict[tuple, object] = {}
 
     def solve(self, problem, **kw) -> SolveResult:
@@ -129,7 +129,7 @@ class IpoptBackend(QPBackendBase):
         return super().solve(problem, **kw)
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         res = solve_qp_batched(qp, lambda: _IpoptQPItemSolver(qp, cfg), cfg.threads, self.name)
         return res.replace(seconds=time.perf_counter() - t0)
@@ -138,5 +138,5 @@ class IpoptBackend(QPBackendBase):
     def solve_nlp(self, nlp: TrajectoryNLP, **kw) -> SolveResult:
         from mps_opt.solvers._ipopt_nlp import solve_trajectory_nlp
 
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         return solve_trajectory_nlp(nlp, cfg, self._nlp_cache, _opts, _status)

@@ -104,10 +104,10 @@ class OsqpBackend(QPBackendBase):
     def __init__(self, config: OsqpConfig | None = None, **options):
         import osqp  # noqa: F401 - fail early (BackendUnavailable via the registry)
 
-        self.config = (config or OsqpConfig()).model_copy(update=options)
+        self.config = (config or OsqpConfig()).with_options(options)
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
-        cfg = self.config.model_copy(update=kw) if kw else self.config
+        cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
         res = solve_qp_batched(qp, lambda: _OsqpItemSolver(qp, cfg), cfg.threads, self.name)
         return res.replace(seconds=time.perf_counter() - t0)

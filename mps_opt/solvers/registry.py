@@ -2,13 +2,19 @@
 
 A backend is a class in its own module (files wrapping a package end in ``_``, e.g.
 ``osqp_.py``, so they never shadow it) that imports its package only when instantiated.
-A backend object has ``name``, ``problem_classes``, a pydantic ``Config`` class
-attribute (``extra="forbid"``, with a ``name`` field) and
-``solve(problem, **kw) -> SolveResult``; a numerical failure is a status, never an
-exception.
+A backend class has ``name``, ``problem_classes`` (the problem classes it solves: the
+one place they are declared), a pydantic ``Config`` class attribute (a
+:class:`SolverConfig`: ``extra="forbid"``, with a ``name`` field) and
+``solve(problem, **options) -> SolveResult``, where ``options`` are fields of its
+``Config`` for this call only, validated by :meth:`SolverConfig.with_options`; a
+numerical failure is a status, never an exception.
 
-The table is static (add a row to ``BACKENDS``); a backend is *available* when its
-module exists and every package in ``requires`` imports.
+The table is static (add a row to ``BACKENDS``) and holds what must be known without
+importing anything: where the class lives, the packages it needs and the extra of
+``pyproject.toml`` that installs them. A backend is *available* when its module exists
+and every package in ``requires`` imports. Reading a backend's ``problem_classes``
+imports its module but not its package, so :func:`available_backends` and
+:func:`backends_for` stay cheap.
 """
 
 from __future__ import annotations
@@ -22,10 +28,6 @@ from typing import Any
 from mps_opt.errors import BackendUnavailable, ConfigError
 from mps_opt.problems import ProblemClass
 
-_LS = ProblemClass.LEAST_SQUARES
-_QP = ProblemClass.QP
-_NLP = ProblemClass.NLP
-
 
 @dataclass(frozen=True)
 class BackendSpec:
@@ -33,43 +35,50 @@ class BackendSpec:
 
     name: registry name (also the ``name:`` of its preset ``solvers/<name>.yaml``).
     module, attr: where the backend class lives.
-    problem_classes: the problem classes it solves.
-    requires: python import names it needs. extra: the pip extra that installs them.
+    requires: python import names of the packages it needs beyond numpy.
+    extra: the ``[project.optional-dependencies]`` extra of pyproject.toml that installs
+      them; "" when they are dependencies of mps-opt itself.
     """
 
     name: str
     module: str
     attr: str
-    problem_classes: frozenset[ProblemClass]
     requires: tuple[str, ...] = ()
     extra: str = ""
+
+    def __post_init__(self):
+        # problem classes live on the backend class; a row written for the older layout
+        # (classes as the fourth field) must not pass silently as ``requires``
+        if not isinstance(self.requires, tuple) or not all(isinstance(r, str)
+                                                          for r in self.requires):
+            raise TypeError(f"solver backend {self.name!r}: requires must be a tuple of "
+                            f"import names, got {self.requires!r} (problem classes are "
+                            f"declared on the backend class)")
+        if not isinstance(self.extra, str):
+            raise TypeError(f"solver backend {self.name!r}: extra must be a str")
 
 
 BACKENDS: tuple[BackendSpec, ...] = (
     # core-smooth: smoothing least squares on numpy / torch.
-    BackendSpec("closed_form", "mps_opt.solvers.closed_form", "ClosedFormBackend",
-                frozenset({_LS})),
-    BackendSpec("gauss_newton", "mps_opt.solvers.gauss_newton", "GaussNewtonBackend",
-                frozenset({_LS})),
+    BackendSpec("closed_form", "mps_opt.solvers.closed_form", "ClosedFormBackend"),
+    BackendSpec("gauss_newton", "mps_opt.solvers.gauss_newton", "GaussNewtonBackend"),
     BackendSpec("closed_form_torch", "mps_opt.solvers.torch_", "ClosedFormTorchBackend",
-                frozenset({_LS}), requires=("torch",), extra="torch"),
+                requires=("torch",), extra="torch"),
     BackendSpec("gauss_newton_torch", "mps_opt.solvers.torch_", "GaussNewtonTorchBackend",
-                frozenset({_LS}), requires=("torch",), extra="torch"),
-    # core-opt: QP / NLP backends (rows to be adjusted by their owner).
-    BackendSpec("cvxpy", "mps_opt.solvers.cvxpy_", "CvxpyBackend",
-                frozenset({_LS, _QP}), requires=("cvxpy",), extra="cvxpy"),
-    BackendSpec("osqp", "mps_opt.solvers.osqp_", "OsqpBackend",
-                frozenset({_LS, _QP}), requires=("osqp", "scipy"), extra="osqp"),
+                requires=("torch",), extra="torch"),
+    # core-opt: QP / NLP backends; their packages are dependencies of mps-opt itself.
+    BackendSpec("cvxpy", "mps_opt.solvers.cvxpy_", "CvxpyBackend", requires=("cvxpy",)),
+    BackendSpec("osqp", "mps_opt.solvers.osqp_", "OsqpBackend", requires=("osqp", "scipy")),
     BackendSpec("clarabel", "mps_opt.solvers.clarabel_", "ClarabelBackend",
-                frozenset({_LS, _QP}), requires=("clarabel", "scipy"), extra="clarabel"),
-    BackendSpec("ipopt", "mps_opt.solvers.ipopt_", "IpoptBackend",
-                frozenset({_LS, _QP, _NLP}), requires=("casadi",), extra="casadi"),
+                requires=("clarabel", "scipy")),
+    BackendSpec("ipopt", "mps_opt.solvers.ipopt_", "IpoptBackend", requires=("casadi",)),
     # perf: batched interior point in numpy for many small banded QPs (constrained_qp)
     BackendSpec("batched_ipm", "mps_opt.solvers.batched_ipm", "BatchedIpmBackend",
-                frozenset({_LS, _QP}), requires=("scipy",)),
-    # tests: wraps another backend and fails a seeded fraction of its solves; it solves
-    # what its inner backend solves (no classes here: never listed as a capable backend)
-    BackendSpec("faulty", "mps_opt.solvers.faulty", "FaultyBackend", frozenset()),
+                requires=("scipy",)),
+    # tests: wraps another backend and fails a seeded fraction of its solves; its class
+    # declares no problem classes (an instance solves what its inner backend solves), so
+    # it is never listed as a capable backend
+    BackendSpec("faulty", "mps_opt.solvers.faulty", "FaultyBackend"),
 )
 
 
@@ -108,9 +117,10 @@ def available_backends() -> list[str]:
 
 
 def backends_for(problem_class: ProblemClass | str) -> list[str]:
-    """Available backends that solve ``problem_class``."""
+    """Available backends that solve ``problem_class`` (imports their modules, not their
+    packages)."""
     pc = ProblemClass(problem_class)
-    return [n for n in available_backends() if pc in _TABLE[n].problem_classes]
+    return [n for n in available_backends() if pc in problem_classes(n)]
 
 
 def get_spec(name: str) -> BackendSpec:
@@ -123,6 +133,34 @@ def get_spec(name: str) -> BackendSpec:
     return spec
 
 
+def install_hint(spec: BackendSpec, missing: list[str]) -> str:
+    """The pip command that installs the ``missing`` packages of ``spec``."""
+    if spec.extra:
+        return f"pip install 'mps-opt[{spec.extra}]'"
+    return (f"pip install {' '.join(missing)} (a dependency of mps-opt itself: "
+            f"reinstalling mps-opt installs it)")
+
+
+def _class_of(spec: BackendSpec) -> type:
+    """The backend class (imports its module, whose package imports are deferred)."""
+    if not _importable(spec.module):
+        raise BackendUnavailable(
+            f"solver backend {spec.name!r}: module {spec.module} is not installed; "
+            f"available: {', '.join(available_backends())}")
+    return getattr(importlib.import_module(spec.module), spec.attr)
+
+
+def problem_classes(name: str) -> frozenset[ProblemClass]:
+    """The problem classes backend ``name`` declares (its class's ``problem_classes``),
+    whether or not its packages are installed."""
+    cls = _class_of(get_spec(name))
+    classes = getattr(cls, "problem_classes", None)
+    if not isinstance(classes, frozenset):
+        raise TypeError(f"solver backend {name!r}: {cls.__name__}.problem_classes must be "
+                        f"a frozenset of ProblemClass, got {classes!r}")
+    return classes
+
+
 def backend_class(name: str) -> type:
     """The backend class of ``name`` (imports its module, not its package)."""
     spec = get_spec(name)
@@ -130,17 +168,23 @@ def backend_class(name: str) -> type:
     if missing:
         raise BackendUnavailable(
             f"solver backend {name!r} needs the package(s) {', '.join(missing)}: "
-            f"pip install mps-opt[{spec.extra}]; available: {', '.join(available_backends())}")
-    if not _importable(spec.module):
-        raise BackendUnavailable(
-            f"solver backend {name!r}: module {spec.module} is not installed; "
-            f"available: {', '.join(available_backends())}")
-    return getattr(importlib.import_module(spec.module), spec.attr)
+            f"{install_hint(spec, missing)}; available: {', '.join(available_backends())}")
+    return _class_of(spec)
 
 
 def config_class(name: str) -> type:
     """The pydantic config model of backend ``name``."""
     return backend_class(name).Config
+
+
+def _invalid_options(name: str, options: dict, error) -> ConfigError:
+    """ConfigError of options that fail a backend's Config (pydantic ValidationError)."""
+    err = error.errors()[0]
+    key = ".".join(map(str, err["loc"]))
+    more = f" (and {error.error_count() - 1} more)" if error.error_count() > 1 else ""
+    return ConfigError(f"solver {name!r}: invalid option {key!r} "
+                       f"(given {options.get(err['loc'][0], '<missing>')!r}): "
+                       f"{err['msg']}{more}")
 
 
 def get_backend(name: str, **options: Any):
@@ -151,8 +195,7 @@ def get_backend(name: str, **options: Any):
     try:
         config = cls.Config(name=name, **options)
     except ValidationError as e:
-        raise ConfigError(f"solver {name!r}: invalid options {options}: {e.errors()[0]['msg']} "
-                          f"(at {'.'.join(map(str, e.errors()[0]['loc']))})") from None
+        raise _invalid_options(name, options, e) from None
     return cls(config)
 
 
@@ -166,10 +209,11 @@ def build_backend(config) -> Any:
 
 def check_supports(backend: Any, problem_class: ProblemClass | str) -> None:
     """Refuse a backend (object or name) that cannot solve ``problem_class``; the message
-    lists the available backends that can."""
+    lists the available backends that can. An object's own ``problem_classes`` count (a
+    wrapper such as ``faulty`` solves what its inner backend solves)."""
     pc = ProblemClass(problem_class)
     if isinstance(backend, str):
-        classes = get_spec(backend).problem_classes
+        classes = problem_classes(backend)
         name = backend
     else:
         classes = frozenset(backend.problem_classes)
@@ -181,13 +225,26 @@ def check_supports(backend: Any, problem_class: ProblemClass | str) -> None:
 
 
 def _config_base():
-    from pydantic import BaseModel, ConfigDict
+    from pydantic import BaseModel, ConfigDict, ValidationError
 
     class SolverConfig(BaseModel):
         """Base of every backend's ``Config``: unknown keys are errors."""
 
         model_config = ConfigDict(extra="forbid", frozen=True)
         name: str
+
+        def with_options(self, options: dict[str, Any]):
+            """This config with ``options`` (fields of the same model) applied, validated
+            as the config itself was: an unknown key or a wrong value is a ConfigError
+            naming the backend and the key. Every backend passes its per-call and
+            constructor options through here (``model_copy(update=...)`` would skip
+            validation: a bad value would only surface as a failed solve)."""
+            if not options:
+                return self
+            try:
+                return type(self).model_validate({**self.model_dump(), **options})
+            except ValidationError as e:
+                raise _invalid_options(self.name, options, e) from None
 
     return SolverConfig
 

@@ -64,6 +64,16 @@ class _TorchBase:
         self.device = self.torch.device(config.device)
         self._maps: dict = {}
 
+    def _for_call(self, kw):
+        """(backend, config) of one call with per-call options ``kw``: this backend, or a
+        fresh one when the options change what is fixed at construction (dtype, device,
+        threads: the tensors and cached maps are built for those)."""
+        cfg = self.config.with_options(kw)
+        fixed = ("dtype", "device", "threads")
+        if any(getattr(cfg, k) != getattr(self.config, k) for k in fixed):
+            return type(self)(cfg), cfg
+        return self, cfg
+
     def _t(self, x):
         t = self.torch
         if isinstance(x, t.Tensor):
@@ -123,8 +133,8 @@ class ClosedFormTorchBackend(_TorchBase):
 
     Config = ClosedFormTorchConfig
 
-    def __init__(self, config: ClosedFormTorchConfig | None = None):
-        super().__init__(config or ClosedFormTorchConfig())
+    def __init__(self, config: ClosedFormTorchConfig | None = None, **options):
+        super().__init__((config or ClosedFormTorchConfig()).with_options(options))
 
     def _map(self, key):
         if key not in self._maps:
@@ -133,6 +143,11 @@ class ClosedFormTorchBackend(_TorchBase):
         return self._maps[key]
 
     def solve(self, problem: SmoothingProblem, **kw) -> SolveResult:
+        """``kw``: fields of :class:`ClosedFormTorchConfig` for this call."""
+        if kw:
+            backend, _ = self._for_call(kw)
+            if backend is not self:
+                return backend.solve(problem)
         t0 = time.perf_counter()
         t = self.torch
         F = problem.horizon
@@ -152,17 +167,20 @@ class GaussNewtonTorchBackend(_TorchBase):
 
     Config = GaussNewtonTorchConfig
 
-    def __init__(self, config: GaussNewtonTorchConfig | None = None):
-        super().__init__(config or GaussNewtonTorchConfig())
+    def __init__(self, config: GaussNewtonTorchConfig | None = None, **options):
+        super().__init__((config or GaussNewtonTorchConfig()).with_options(options))
         t = self.torch
         self.linalg = LinAlg(inv=t.linalg.inv, solve=t.linalg.solve,
                              eye=lambda n, like: t.eye(n, dtype=like.dtype, device=like.device),
                              amax=lambda x: float(x.abs().max()) if x.numel() else 0.0)
 
     def solve(self, problem: SmoothingProblem, **kw) -> SolveResult:
+        """``kw``: fields of :class:`GaussNewtonTorchConfig` for this call."""
+        backend, c = self._for_call(kw)
+        if backend is not self:
+            return backend.solve(problem)
         t0 = time.perf_counter()
         t = self.torch
-        c = self.config
         F = problem.horizon
         key = _key(F, problem.weights)
         with t.no_grad():

@@ -10,8 +10,7 @@ from mps_opt.problems import ProblemClass
 from mps_opt.solvers import registry
 
 
-@pytest.mark.parametrize("name", ["closed_form", "gauss_newton", "closed_form_torch",
-                                  "gauss_newton_torch"])
+@pytest.mark.parametrize("name", registry.all_backends())
 def test_solver_presets_load(name):
     if name not in registry.available_backends():
         pytest.skip(f"{name} not installed")
@@ -103,13 +102,12 @@ def test_unknown_backend_lists_available():
 
 def test_missing_package_names_package_and_extra(monkeypatch):
     spec = registry.BackendSpec("fancy", "mps_opt.solvers.closed_form", "ClosedFormBackend",
-                                frozenset({ProblemClass.QP}), requires=("no_such_pkg_xyz",),
-                                extra="fancy")
+                                requires=("no_such_pkg_xyz",), extra="fancy")
     monkeypatch.setitem(registry._TABLE, "fancy", spec)
     assert "fancy" in registry.all_backends() and "fancy" not in registry.available_backends()
     with pytest.raises(BackendUnavailable) as e:
         registry.get_backend("fancy")
-    assert "no_such_pkg_xyz" in str(e.value) and "mps-opt[fancy]" in str(e.value)
+    assert "no_such_pkg_xyz" in str(e.value) and "pip install 'mps-opt[fancy]'" in str(e.value)
 
 
 def test_check_supports_lists_capable_backends():

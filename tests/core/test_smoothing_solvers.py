@@ -1,5 +1,8 @@
-"""Smoothing backends: agreement with an independent dense reference and with each other,
-known optima, one-step Gauss-Newton, bad input as a status."""
+"""The native smoothing backends (those with a ``dtype`` option: numpy and torch) in
+float32 and float64: agreement with an independent dense reference and with each other,
+known optima to float64 precision, one-step Gauss-Newton, bad input as a status with a
+finite fallback. What every least-squares backend must do is in
+tests/core_opt/test_conformance.py."""
 
 from __future__ import annotations
 
@@ -8,12 +11,33 @@ import pytest
 
 from mps_opt.cli.bench_solvers import cv_like_anchors
 from mps_opt.problems import SmoothingProblem, SmoothingWeights, SolveStatus
-from mps_opt.solvers.registry import available_backends, get_backend
+from mps_opt.errors import BackendUnavailable
+from mps_opt.problems import ProblemClass
+from mps_opt.solvers.registry import (all_backends, backend_class, get_backend,
+                                      problem_classes)
 
 from .conftest import dense_reference, random_problem
 
-OURS = [n for n in ("closed_form", "gauss_newton", "closed_form_torch", "gauss_newton_torch")
-        if n in available_backends()]
+
+def native_backends(prefix: str = "") -> list:
+    """Registry backends that solve least squares and have a ``dtype`` option (names
+    starting with ``prefix``); those not installed are skipped with the reason."""
+    out = []
+    for name in all_backends():
+        if not name.startswith(prefix) or \
+                ProblemClass.LEAST_SQUARES not in problem_classes(name):
+            continue
+        try:
+            cls = backend_class(name)
+        except BackendUnavailable as e:
+            out.append(pytest.param(name, marks=pytest.mark.skip(reason=str(e))))
+            continue
+        if "dtype" in cls.Config.model_fields:
+            out.append(name)
+    return out
+
+
+OURS = native_backends()
 
 
 def rel_err(a, b):
@@ -70,7 +94,7 @@ def test_constant_velocity_line_is_returned_unchanged(name):
     assert np.abs(got[..., 2:] - cur[:, None, 2:]).max() < tol
 
 
-@pytest.mark.parametrize("name", [n for n in OURS if n.startswith("gauss_newton")])
+@pytest.mark.parametrize("name", native_backends("gauss_newton"))
 def test_gauss_newton_reaches_linear_optimum_in_one_iteration(name):
     p = random_problem(shape=(5,), F=40, seed=5)
     ref = get_backend("closed_form", dtype="float64").solve(p).solution
@@ -110,13 +134,6 @@ def test_non_finite_anchors_are_a_status_not_an_exception(name):
     assert res.statuses[0, 0] == SolveStatus.OPTIMAL.value
     ref = get_backend("closed_form", dtype="float64").solve(p).solution
     assert rel_err(res.solution[0, 0], ref[0, 0]) < 1e-4  # the others are unaffected
-
-
-@pytest.mark.parametrize("name", OURS)
-def test_empty_batch(name):
-    p = SmoothingProblem(np.zeros((0, 8, 2)), np.zeros((0, 2)), np.zeros((0, 4)))
-    res = get_backend(name).solve(p)
-    assert res.solution.shape == (0, 8, 4)
 
 
 def test_closed_form_map_is_cached():

@@ -5,6 +5,7 @@ of MISSION.md, not from the lowering under test)."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -12,31 +13,84 @@ import pytest
 from mps_opt.problems import SmoothingProblem, SmoothingWeights
 
 DATA = Path(__file__).resolve().parents[1] / "data"
+REPO_ROOT = Path(__file__).resolve().parents[2]
 REAL = DATA / "637f20cafde22ff8.tfrecord"
 
-# Each QP/NLP backend with its options, as tested (cvxpy once per installed solver).
-QP_BACKENDS = [("osqp", {}), ("clarabel", {}), ("ipopt", {}),
-               ("cvxpy", {"solver": "CLARABEL"}), ("cvxpy", {"solver": "OSQP"}),
-               ("cvxpy", {"solver": "SCS"})]
+# Option sets a backend is tested under instead of its defaults alone: cvxpy once per
+# conic/QP solver it can drive (one that is not installed is skipped at run time).
+VARIANTS: dict[str, list[dict]] = {
+    "cvxpy": [{"solver": "CLARABEL"}, {"solver": "OSQP"}, {"solver": "SCS"}],
+}
+# Backends that declare no problem classes because they wrap another backend, with the
+# options that make them a pass-through over ``inner``: they are tested wrapping the first
+# available backend of each problem class (what they add is tested on its own).
+WRAPPERS: dict[str, Callable[[str], dict]] = {
+    "faulty": lambda inner: {"inner": inner, "fraction": 0.0},
+}
 
 
-def backend_params():
-    from mps_opt.solvers.registry import available_backends
+def _label(name: str, opts: dict) -> str:
+    if "inner" in opts:
+        return f"{name}-{opts['inner']}"
+    return name + "".join(f"-{str(v).lower()}" for v in opts.values())
 
+
+def _unavailable(name: str) -> str | None:
+    """Why backend ``name`` cannot be built here (None when it can)."""
+    from mps_opt.errors import BackendUnavailable
+    from mps_opt.solvers import registry
+
+    try:
+        registry.backend_class(name)
+    except BackendUnavailable as e:
+        return str(e)
+    return None
+
+
+def backend_params(problem_class=None):
+    """pytest params (name, options) of every backend in the registry that declares
+    ``problem_class`` (every backend when None), each option set of ``VARIANTS``, and the
+    wrappers of ``WRAPPERS`` over the first available backend of the class. Backends that
+    are not installed are skipped with the registry's reason; a new backend is picked up
+    without editing any list."""
+    from mps_opt.errors import BackendUnavailable
+    from mps_opt.problems import ProblemClass
+    from mps_opt.solvers import registry
+
+    pc = None if problem_class is None else ProblemClass(problem_class)
     out = []
-    avail = set(available_backends())
-    for name, opts in QP_BACKENDS:
-        marks = []
-        if name not in avail:
-            marks.append(pytest.mark.skip(reason=f"{name} not installed"))
-        elif name == "cvxpy":
-            import cvxpy as cp
-
-            if opts["solver"] not in cp.installed_solvers():
-                marks.append(pytest.mark.skip(reason=f"cvxpy {opts['solver']} not installed"))
-        label = name + ("-" + opts["solver"].lower() if "solver" in opts else "")
-        out.append(pytest.param(name, opts, id=label, marks=marks))
+    for name in registry.all_backends():
+        try:
+            classes = registry.problem_classes(name)
+        except BackendUnavailable as e:  # its module is missing: classes unknown
+            out.append(pytest.param(name, {}, id=name, marks=pytest.mark.skip(reason=str(e))))
+            continue
+        if name in WRAPPERS:
+            inner = [n for n in (registry.available_backends() if pc is None
+                                 else registry.backends_for(pc)) if n not in WRAPPERS]
+            if inner:
+                opts = WRAPPERS[name](inner[0])
+                out.append(pytest.param(name, opts, id=_label(name, opts)))
+            continue
+        if pc is not None and pc not in classes:
+            continue
+        why = _unavailable(name)
+        marks = [pytest.mark.skip(reason=why)] if why else []
+        for opts in VARIANTS.get(name, [{}]):
+            out.append(pytest.param(name, opts, id=_label(name, opts), marks=marks))
     return out
+
+
+def make_backend(name: str, opts: dict):
+    """The backend, or a skip with the reason when an option names something not
+    installed here (e.g. a cvxpy solver)."""
+    from mps_opt.errors import BackendUnavailable
+    from mps_opt.solvers import registry
+
+    try:
+        return registry.get_backend(name, **opts)
+    except BackendUnavailable as e:
+        pytest.skip(str(e))
 
 
 def random_smoothing(B: int, F: int, seed: int = 0) -> SmoothingProblem:

@@ -1,110 +1,52 @@
-"""Every QP/NLP backend on the unconstrained smoothing problem equals closed_form (and an
-independent dense least-squares solve) to 1e-4 relative; bad input is a status."""
+"""The registry's answers about backends: the fallback of the QP backends on bad smoothing
+input, unknown and missing backends (with a pip hint that names a real extra of
+pyproject.toml), and problem-class checks. The known optima every backend must reach are
+in test_conformance.py."""
 
 from __future__ import annotations
 
+import re
+import tomllib
+
 import numpy as np
 import pytest
-import scipy.sparse as sp
 
 from mps_opt.errors import BackendUnavailable
-from mps_opt.problems import ProblemClass, QuadraticProgram, SmoothingProblem, SolveStatus
+from mps_opt.problems import ProblemClass, SmoothingProblem, SolveStatus
 from mps_opt.solvers import registry
+from mps_opt.solvers._qp import QPBackendBase
 
-from .conftest import backend_params, dense_reference, random_smoothing, real_smoothing, \
-    relative_deviation
+from .conftest import (REPO_ROOT, backend_params, make_backend, random_smoothing,
+                       relative_deviation)
 
 TOL = 1e-4
 
 
-def _closed_form(problem):
-    return registry.get_backend("closed_form", dtype="float64").solve(problem).solution
+def _qp_lowered(params):
+    """The params whose backend solves smoothing problems by lowering them to a QP (and
+    those skipped as not installed, so the skip and its reason show)."""
+    def lowered(name):
+        try:
+            return issubclass(registry.backend_class(name), QPBackendBase)
+        except BackendUnavailable:
+            return False
+    return [p for p in params if p.marks or lowered(p.values[0])]
 
 
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_random_anchors_equal_closed_form(name, opts):
-    problem = random_smoothing(B=6, F=25, seed=1)
-    res = registry.get_backend(name, **opts).solve(problem)
-    assert res.status.ok, res.extras
-    ref = dense_reference(problem)
-    assert relative_deviation(res.solution, ref, problem.current) < TOL
-    assert relative_deviation(res.solution, _closed_form(problem), problem.current) < TOL
-    assert res.solution.shape == (6, 25, 4) and res.seconds > 0
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_real_scenario_anchors_equal_closed_form(name, opts):
-    problem = real_smoothing(F=30)
-    problem = SmoothingProblem(problem.anchors[:8], problem.goals[:8], problem.current[:8])
-    res = registry.get_backend(name, **opts).solve(problem)
-    assert res.status.ok
-    assert relative_deviation(res.solution, _closed_form(problem), problem.current) < TOL
-
-
-def test_dense_reference_matches_closed_form():
-    # the two references agree with each other (so either failing points at the backend)
-    problem = random_smoothing(B=3, F=15, seed=4)
-    assert relative_deviation(_closed_form(problem), dense_reference(problem),
-                              problem.current) < 1e-9
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_constant_velocity_anchors_returned_unchanged(name, opts):
-    F, dt = 20, 0.1
-    cur = np.array([[10.0, -5.0, 3.0, 1.0], [0.0, 0.0, -2.0, 0.5]])
-    t = np.arange(1, F + 1)[None, :, None] * dt
-    anchors = cur[:, None, :2] + t * cur[:, None, 2:]
-    problem = SmoothingProblem(anchors, anchors[:, -1].copy(), cur)
-    res = registry.get_backend(name, **opts).solve(problem)
-    assert np.abs(res.solution[..., :2] - anchors).max() < 1e-5
-    assert np.abs(res.solution[..., 2:] - cur[:, None, 2:]).max() < 1e-5
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_non_finite_anchors_give_status_and_fallback(name, opts):
+@pytest.mark.parametrize("name,opts", _qp_lowered(backend_params(ProblemClass.LEAST_SQUARES)))
+def test_qp_backends_fall_back_to_the_anchors(name, opts):
     problem = random_smoothing(B=3, F=10, seed=2)
     anchors = problem.anchors.copy()
     anchors[1, 4, 0] = np.nan
-    bad = SmoothingProblem(anchors, problem.goals, problem.current)
-    res = registry.get_backend(name, **opts).solve(bad)
+    res = make_backend(name, opts).solve(SmoothingProblem(anchors, problem.goals,
+                                                          problem.current))
     assert res.statuses[1] == SolveStatus.INVALID_INPUT
-    assert res.statuses[0].ok and res.statuses[2].ok
     assert res.status == SolveStatus.INVALID_INPUT
     assert res.extras["fallbacks"] == 1
     # the fallback is the unrefined anchors
     np.testing.assert_array_equal(res.solution[1, 5:, :2], anchors[1, 5:])
-    ref = _closed_form(problem)
+    ref = registry.get_backend("closed_form", dtype="float64").solve(problem).solution
     assert relative_deviation(res.solution[[0, 2]], ref[[0, 2]], problem.current[[0, 2]]) < TOL
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_zero_trajectories(name, opts):
-    problem = SmoothingProblem(np.zeros((0, 10, 2)), np.zeros((0, 2)), np.zeros((0, 4)))
-    res = registry.get_backend(name, **opts).solve(problem)
-    assert res.solution.shape == (0, 10, 4)
-    assert res.status == SolveStatus.SKIPPED
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_infeasible_qp_is_a_status(name, opts):
-    # x0 >= 1 and x0 <= -1 cannot both hold
-    qp = QuadraticProgram(P=sp.eye(2), q=np.zeros((2, 2)),
-                          A=sp.csc_matrix(np.array([[1.0, 0.0], [1.0, 0.0]])),
-                          l=np.array([1.0, -np.inf]), u=np.array([np.inf, -1.0]))
-    res = registry.get_backend(name, **opts).solve(qp)
-    assert not res.status.ok
-    assert all(not s.ok for s in res.statuses)
-
-
-@pytest.mark.parametrize("name,opts", backend_params())
-def test_constrained_qp_known_optimum(name, opts):
-    # min 0.5|x|^2 + q.x s.t. x0 + x1 <= 1, x1 >= 0.3, batched over two q (KKT by hand)
-    qp = QuadraticProgram(P=sp.eye(2), q=np.array([[-1.0, -1.0], [-2.0, 0.0]]),
-                          A=sp.csc_matrix(np.array([[1.0, 1.0], [0.0, 1.0]])),
-                          l=np.array([-np.inf, 0.3]), u=np.array([1.0, np.inf]))
-    res = registry.get_backend(name, **opts).solve(qp)
-    assert res.status.ok
-    np.testing.assert_allclose(res.solution, [[0.5, 0.5], [0.7, 0.3]], atol=1e-5)
 
 
 def test_unknown_backend_lists_available():
@@ -114,14 +56,41 @@ def test_unknown_backend_lists_available():
         assert name in str(e.value)
 
 
-def test_missing_package_names_extra_and_alternatives(monkeypatch):
+def _names(requirements: list[str]) -> set[str]:
+    return {re.match(r"[A-Za-z0-9_.-]+", r).group(0).lower() for r in requirements}
+
+
+def test_every_install_hint_names_what_pyproject_installs():
+    project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+    core = _names(project["dependencies"])
+    extras = project["optional-dependencies"]
+    for spec in registry.BACKENDS:
+        # the import names of these packages are their distribution names
+        needed = set(spec.requires)
+        if spec.extra:
+            assert spec.extra in extras, f"{spec.name}: no extra {spec.extra!r} in pyproject"
+            assert needed <= core | _names(extras[spec.extra]), spec
+        else:
+            assert needed <= core, f"{spec.name}: {needed - core} are no dependency of mps-opt"
+
+
+@pytest.mark.parametrize("backend,package", [("osqp", "osqp"), ("closed_form_torch", "torch")])
+def test_missing_package_names_a_true_hint_and_alternatives(monkeypatch, backend, package):
     real = registry._importable
-    monkeypatch.setattr(registry, "_importable", lambda n: False if n == "osqp" else real(n))
+    monkeypatch.setattr(registry, "_importable", lambda n: False if n == package else real(n))
     with pytest.raises(BackendUnavailable) as e:
-        registry.get_backend("osqp")
+        registry.get_backend(backend)
     msg = str(e.value)
-    assert "pip install mps-opt[osqp]" in msg and "clarabel" in msg
-    assert "osqp" not in registry.available_backends()
+    assert f"needs the package(s) {package}" in msg and "closed_form" in msg
+    spec = registry.get_spec(backend)
+    assert registry.install_hint(spec, [package]) in msg
+    if spec.extra:  # torch is an extra of pyproject.toml ...
+        assert f"pip install 'mps-opt[{spec.extra}]'" in msg
+    else:  # ... osqp a dependency of mps-opt itself (there is no [osqp] extra)
+        assert f"pip install {package} " in msg and "mps-opt[" not in msg
+    assert backend not in registry.available_backends()
+    # what it solves is still known (the class is importable without its package)
+    assert ProblemClass.LEAST_SQUARES in registry.problem_classes(backend)
 
 
 def test_qp_backend_refused_for_nlp_lists_those_that_can():
@@ -129,3 +98,10 @@ def test_qp_backend_refused_for_nlp_lists_those_that_can():
         registry.check_supports("osqp", ProblemClass.NLP)
     assert "ipopt" in str(e.value)
     registry.check_supports("ipopt", ProblemClass.NLP)
+
+
+def test_a_row_in_the_old_layout_is_refused():
+    # problem classes are declared on the class; a frozenset in the requires slot is an error
+    with pytest.raises(TypeError, match="problem classes are declared on the backend class"):
+        registry.BackendSpec("x", "mps_opt.solvers.osqp_", "OsqpBackend",
+                             frozenset({ProblemClass.QP}))

@@ -12,9 +12,11 @@ from mps_opt.formulations.constrained_qp import (ConstrainedQP, ConstrainedQPCon
                                                  trajectory_limits)
 from mps_opt.formulations.two_step import TwoStep
 from mps_opt.lowering import smoothing_energy, smoothing_solution_dense
+from mps_opt.problems import ProblemClass
 from mps_opt.solvers import registry
 
-from .conftest import backend_params, random_smoothing, real_smoothing, relative_deviation
+from .conftest import (backend_params, make_backend, random_smoothing, real_smoothing,
+                       relative_deviation)
 from .scenes import line, make_scene, proposals_from
 
 TOL = 1e-4
@@ -43,14 +45,14 @@ def _reference(pr, lim):
     return registry.get_backend("clarabel").solve(qp).solution
 
 
-@pytest.mark.parametrize("name,opts", backend_params())
+@pytest.mark.parametrize("name,opts", backend_params(ProblemClass.QP))
 def test_backends_agree_and_limits_hold(name, opts):
     pr, lim = _limits_problem()
     unconstrained = smoothing_solution_dense(pr)
     v0 = violations(unconstrained, pr.current, dt=0.1, **lim)
     assert max(v.max() for v in v0.values()) > 0.5  # the limits do bind
     qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
-    res = registry.get_backend(name, **opts).solve(qp)
+    res = make_backend(name, opts).solve(qp)
     assert res.status.ok
     tol, viol = LOOSE.get(str(opts.get("solver", "")).lower(), (TOL, VIOLATION))
     v = violations(res.solution, pr.current, dt=0.1, **lim)
