@@ -199,16 +199,6 @@ class QuadraticProgram:
                 -1, a.shape[-1])[flat_index]
         return np.ascontiguousarray(a)
 
-    def pattern_key(self) -> tuple:
-        """Hashable key of the sparsity pattern (backends cache set-ups on it)."""
-        P, A = self.P, self.A
-        return (P.shape[0], A.shape[0], hash(P.indptr.tobytes()), hash(P.indices.tobytes()),
-                hash(A.indptr.tobytes()), hash(A.indices.tobytes()),
-                hash(np.isfinite(self.l).reshape(-1, max(A.shape[0], 1))[:1].tobytes())
-                if A.shape[0] else 0,
-                hash(np.isfinite(self.u).reshape(-1, max(A.shape[0], 1))[:1].tobytes())
-                if A.shape[0] else 0)
-
     def replace(self, **changes) -> "QuadraticProgram":
         return dataclasses.replace(self, **changes)
 
@@ -236,7 +226,8 @@ class TrajectoryNLP:
       (ordered; list both orders for f_C as scored).
     length_scale, width_scale: field sigmas = scale * (length / 2, width / 2), at least
       5 cm (as mps_opt.factors.fields.FieldParams).
-    smooth_max_temperature: tau of the log-sum-exp smooth max.
+    smooth_max_temperature: tau of the log-mean-exp smooth max
+      ``tau * log(mean exp(z / tau))``.
     """
 
     anchors: np.ndarray

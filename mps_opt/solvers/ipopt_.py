@@ -20,10 +20,13 @@ The NLP objective (``TrajectoryNLP``), per agent i of the candidate and step t:
 where ``phi_i^t(x) = exp(-0.5 (u^2/s_l^2 + v^2/s_w^2))`` with (u, v) the offset of x from
 agent i's position rotated into its (fixed) heading frame, ``s_l = length_scale *
 length/2``, ``s_w = width_scale * width/2`` (mps_opt.factors.fields). The paper takes a
-max over points; here it is the smooth maximum ``smax(z) = tau * log(sum exp(z / tau))``
-(log-sum-exp, shifted by the max at the warm start for numerical safety), an upper bound
-of the max within ``tau * log(P)``. Headings are held at the warm start (heading from the
-velocity direction is not smooth at low speed).
+max over points; here it is the log-mean-exp smooth maximum
+``smax(z) = tau * log(mean_k exp(z_k / tau))`` over the P points (see
+:mod:`mps_opt.solvers._ipopt_nlp`), a lower bound of the max within ``tau * log(P)``
+(``max z - tau log P <= smax(z) <= max z``) that is 0 where every field value is 0. It
+is not shifted: field values lie in [0, 1], so ``exp(z / tau)`` stays finite for any
+``tau`` above 1/709. Headings are held at the warm start (heading from the velocity
+direction is not smooth at low speed).
 """
 
 from __future__ import annotations
