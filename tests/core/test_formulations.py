@@ -8,7 +8,10 @@ import pytest
 from mps_opt.cli.bench_solvers import cv_like_anchors
 from mps_opt.factors import FACTOR_TYPES
 from mps_opt.formulations import load_formulation
+from mps_opt.problems import SmoothingProblem
 from mps_opt.proposals.base import ProposalSet
+
+from .conftest import dense_reference
 
 J, F = 4, 20
 
@@ -43,7 +46,19 @@ def test_two_step_on_real_scene(real_history, solver):
     assert {"smooth", "score", "select"} <= set(r.seconds)
     total = sum(r.factor_energies.values())
     np.testing.assert_allclose(r.energies, total)
-    # the chosen trajectory is the smoothing optimum of the chosen candidate
+    # the chosen trajectory is the smoothing optimum of the chosen candidate: it agrees
+    # with an independent dense least-squares solve of that problem (world frame, float64;
+    # the backend works in float32 in the scene frame: measured ~1e-5 m apart)
+    k = np.arange(K)
+    present = np.isfinite(real_history.current_state).all(-1)
+    assert present.any()
+    weights = f.config.weights.smoothing(f.config.dt)
+    chosen = SmoothingProblem(p.anchors[k, r.chosen][present], p.goals[k, r.chosen][present],
+                              real_history.current_state[present], weights)
+    optimum = dense_reference(chosen)
+    assert np.abs(r.trajectory[present][..., :2] - optimum[..., :2]).max() < 1e-3
+    assert np.abs(r.trajectory[present][..., 2:] - optimum[..., 2:]).max() < 1e-3
+    # ... and the same draw gives the same answer (the rng is the only randomness)
     again = f.refine(real_history, p, np.random.default_rng(1))
     assert (again.chosen == r.chosen).all()
     np.testing.assert_array_equal(again.trajectory, r.trajectory)
