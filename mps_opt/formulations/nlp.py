@@ -1,7 +1,7 @@
 """``nlp``: the whole factor graph of a candidate (f_M, f_G, f_L, f_A, f_O, f_C of every
 agent) as one CasADi NLP solved by IPOPT, warm-started at the smoothed (two_step)
 proposal. The paper's max over points is the log-mean-exp smooth maximum (see
-:mod:`mps_opt.solvers._ipopt_nlp`); headings of fields and boxes are held at the warm
+:mod:`mps_opt.factors.symbolic`); headings of fields and boxes are held at the warm
 start.
 
 Only the best ``refine_top`` (M) candidates of each rollout after two_step scoring are

@@ -22,7 +22,7 @@ agent i's position rotated into its (fixed) heading frame, ``s_l = length_scale 
 length/2``, ``s_w = width_scale * width/2`` (mps_opt.factors.fields). The paper takes a
 max over points; here it is the log-mean-exp smooth maximum
 ``smax(z) = tau * log(mean_k exp(z_k / tau))`` over the P points (see
-:mod:`mps_opt.solvers._ipopt_nlp`), a lower bound of the max within ``tau * log(P)``
+:mod:`mps_opt.factors.symbolic`), a lower bound of the max within ``tau * log(P)``
 (``max z - tau log P <= smax(z) <= max z``) that is 0 where every field value is 0. It
 is not shifted: field values lie in [0, 1], so ``exp(z / tau)`` stays finite for any
 ``tau`` above 1/709. Headings are held at the warm start (heading from the velocity
@@ -139,7 +139,52 @@ class IpoptBackend(QPBackendBase):
 
     # ------------------------------------------------------------------ factor-graph NLP
     def solve_nlp(self, nlp: TrajectoryNLP, **kw) -> SolveResult:
-        from mps_opt.solvers._ipopt_nlp import solve_trajectory_nlp
+        """Solve the factor-graph NLP (expressions from :mod:`mps_opt.factors.symbolic`);
+        never raises on bad data (a status instead). The solver is cached on the NLP's
+        structure key."""
+        import casadi as ca
+
+        from mps_opt.factors import symbolic
 
         cfg = self.config.with_options(kw)
-        return solve_trajectory_nlp(nlp, cfg, self._nlp_cache, _opts, _status)
+        t0 = time.perf_counter()
+        init = np.array(nlp.initial, float)
+        try:
+            sym = symbolic.prepare(nlp)
+            if not (np.isfinite(sym.data).all() and np.isfinite(sym.x0).all()):
+                return SolveResult(init, SolveStatus.INVALID_INPUT, 0,
+                                   time.perf_counter() - t0, "ipopt")
+        except (ValueError, IndexError) as e:
+            return SolveResult(init, SolveStatus.INVALID_INPUT, 0, time.perf_counter() - t0,
+                               "ipopt", extras={"error": str(e)})
+        if len(sym.active) == 0:
+            return SolveResult(init, SolveStatus.SKIPPED, 0, time.perf_counter() - t0, "ipopt")
+        solver = self._nlp_cache.get(sym.key)
+        built = solver is None
+        if built:
+            x, p, f = symbolic.objective(nlp, graph=getattr(cfg, "graph", "mx"))
+            solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, _opts(cfg, warm=False))
+            if len(self._nlp_cache) > 32:
+                self._nlp_cache.clear()
+            self._nlp_cache[sym.key] = solver
+        t1 = time.perf_counter()
+        try:
+            sol = solver(x0=sym.x0, p=sym.data)
+            stats = solver.stats()
+            status = _status(stats)
+            x = np.array(sol["x"]).ravel()
+            iters = int(stats.get("iter_count", 0))
+            objective = float(sol["f"])
+        except RuntimeError as e:  # CasADi raises on evaluation errors
+            return SolveResult(init, SolveStatus.NUMERICAL_ERROR, 0, time.perf_counter() - t0,
+                               "ipopt", extras={"error": str(e)})
+        out = init
+        if np.isfinite(x).all():
+            out = symbolic.to_states(nlp, sym.active, x)
+        elif status.ok:
+            status = SolveStatus.NUMERICAL_ERROR
+        return SolveResult(out, status, iters, time.perf_counter() - t0, "ipopt",
+                           extras={"objective": objective,
+                                   "build_seconds": t1 - t0 if built else 0.0,
+                                   "variables": int(len(sym.x0)), "pairs": sym.pairs,
+                                   "edge_states": sym.edge_states})

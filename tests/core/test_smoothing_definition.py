@@ -108,7 +108,7 @@ def test_qp_lowering_matches_the_operator():
 
 def test_nlp_objective_matches_the_operator():
     pytest.importorskip("casadi")
-    from mps_opt.solvers._ipopt_nlp import nlp_energies
+    from mps_opt.factors.symbolic import nlp_energies
 
     s, a, g, c = _data(B=3, F=8)
     N, F = a.shape[:2]

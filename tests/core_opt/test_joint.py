@@ -18,7 +18,7 @@ from mps_opt.formulations.nlp import NLPConfig, candidate_nlp
 from mps_opt.formulations.scp import SCPConfig
 from mps_opt.formulations.two_step import TwoStepConfig
 from mps_opt.problems import SolveResult, SolveStatus
-from mps_opt.solvers._ipopt_nlp import nlp_energies
+from mps_opt.factors.symbolic import nlp_energies
 from mps_opt.build import build_formulation
 
 from .scenes import line, make_scene, proposals_from

@@ -1,4 +1,7 @@
-"""CasADi construction and IPOPT solve of :class:`~mps_opt.problems.TrajectoryNLP`.
+"""The MPS factor graph of :class:`~mps_opt.problems.TrajectoryNLP` as CasADi expressions:
+the symbolic form of the same factors that :mod:`mps_opt.factors.smooth`,
+:mod:`mps_opt.factors.fields` and :mod:`mps_opt.factors.scoring` evaluate in numpy.
+An NLP backend (``ipopt``) builds its solver from :func:`objective`.
 
 Objective (exactly what :func:`nlp_energies` evaluates), with the fields of
 :mod:`mps_opt.factors.fields` (``G = exp(-m^2 / 2)``, no cut-off: the NLP must be
@@ -14,19 +17,20 @@ where the paper's max is the *log-mean-exp* smooth maximum
 pairs cost nothing. Headings of fields and boxes are data (held at the warm start).
 
 The data (smoothing right-hand sides, box-point offsets, field rotations and sigmas,
-edge points) are CasADi parameters; the solver is cached on the structure (agents,
-horizon, pair and edge index lists), so a repeated structure re-solves without rebuilding.
+edge points) are CasADi parameters; :func:`structure_key` identifies the structure
+(agents, horizon, pair and edge index lists), so a backend that caches its solver on it
+re-solves a repeated structure without rebuilding.
 """
 
 from __future__ import annotations
 
-import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from mps_opt.factors.fields import BOX_COEFFS
 from mps_opt.lowering import smoothing_jacobian, smoothing_rhs
-from mps_opt.problems import SolveResult, SolveStatus, TrajectoryNLP
+from mps_opt.problems import TrajectoryNLP
 
 
 def _structure(nlp: TrajectoryNLP):
@@ -194,56 +198,44 @@ def nlp_energies(nlp: TrajectoryNLP, states: np.ndarray, smooth: bool = True) ->
     return {k: float(v) for k, v in zip(terms, out)}
 
 
-def solve_trajectory_nlp(nlp: TrajectoryNLP, cfg, cache: dict, opts_fn, status_fn) -> SolveResult:
-    """Solve with IPOPT; never raises on bad data (a status instead)."""
-    import casadi as ca
 
-    t0 = time.perf_counter()
-    init = np.array(nlp.initial, float)
-    try:
-        act, slot, pairs, ei, et = _structure(nlp)
-        data = np.concatenate(_data(nlp, act, slot, pairs, ei, et))
-        x0 = _local(nlp, act)
-        if not (np.isfinite(data).all() and np.isfinite(x0).all()):
-            return SolveResult(init, SolveStatus.INVALID_INPUT, 0, time.perf_counter() - t0,
-                               "ipopt")
-    except (ValueError, IndexError) as e:
-        return SolveResult(init, SolveStatus.INVALID_INPUT, 0, time.perf_counter() - t0,
-                           "ipopt", extras={"error": str(e)})
-    if len(act) == 0:
-        return SolveResult(init, SolveStatus.SKIPPED, 0, time.perf_counter() - t0, "ipopt")
-    key = _key(nlp, act, pairs, ei, et)
-    solver = cache.get(key)
-    built = False
-    if solver is None:
-        x, p, terms = _expressions(nlp, act, slot, pairs, ei, et, smooth=True,
-                                   graph=getattr(cfg, "graph", "mx"))
-        f = terms["smooth"] + terms["obstacle"] + terms["collision"]
-        solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, opts_fn(cfg, warm=False))
-        if len(cache) > 32:
-            cache.clear()
-        cache[key] = solver
-        built = True
-    t1 = time.perf_counter()
-    try:
-        sol = solver(x0=x0, p=data)
-        stats = solver.stats()
-        status = status_fn(stats)
-        x = np.array(sol["x"]).ravel()
-        iters = int(stats.get("iter_count", 0))
-        objective = float(sol["f"])
-    except RuntimeError as e:  # CasADi raises on evaluation errors
-        return SolveResult(init, SolveStatus.NUMERICAL_ERROR, 0, time.perf_counter() - t0,
-                           "ipopt", extras={"error": str(e)})
-    F = nlp.anchors.shape[1]
-    out = init.copy()
-    if np.isfinite(x).all():
-        loc = x.reshape(len(act), F, 4)
-        loc[..., :2] += nlp.current[act, None, :2]
-        out[act] = loc
-    elif status.ok:
-        status = SolveStatus.NUMERICAL_ERROR
-    return SolveResult(out, status, iters, time.perf_counter() - t0, "ipopt",
-                       extras={"objective": objective, "build_seconds": t1 - t0 if built else 0.0,
-                               "variables": int(len(x0)), "pairs": int(len(pairs)),
-                               "edge_states": int(len(ei))})
+
+@dataclass(frozen=True)
+class SymbolicNLP:
+    """What a backend needs to solve a TrajectoryNLP: variables ``x`` (the active agents'
+    states, positions local to each current position), parameters ``p`` with their
+    values ``data``, the objective terms, the start ``x0``, the active agents ``active``
+    and ``key`` (equal keys: the same expressions up to parameter values)."""
+
+    active: np.ndarray
+    data: np.ndarray
+    x0: np.ndarray
+    key: tuple
+    pairs: int
+    edge_states: int
+
+
+def prepare(nlp: TrajectoryNLP) -> SymbolicNLP:
+    """Index structure and parameter values of ``nlp`` (ValueError / IndexError on
+    inconsistent arrays)."""
+    act, slot, pairs, ei, et = _structure(nlp)
+    data = np.concatenate(_data(nlp, act, slot, pairs, ei, et))
+    return SymbolicNLP(act, data, _local(nlp, act), _key(nlp, act, pairs, ei, et),
+                       int(len(pairs)), int(len(ei)))
+
+
+def objective(nlp: TrajectoryNLP, graph: str = "mx"):
+    """(x, p, f): CasADi variables, parameters and the total objective (smooth max)."""
+    act, slot, pairs, ei, et = _structure(nlp)
+    x, p, terms = _expressions(nlp, act, slot, pairs, ei, et, smooth=True, graph=graph)
+    return x, p, terms["smooth"] + terms["obstacle"] + terms["collision"]
+
+
+def to_states(nlp: TrajectoryNLP, active: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """[N, F, 4] states: the solution ``x`` for the active agents, ``initial`` for the
+    others (positions back in the problem's frame)."""
+    out = np.array(nlp.initial, float)
+    loc = np.asarray(x, float).reshape(len(active), nlp.anchors.shape[1], 4).copy()
+    loc[..., :2] += nlp.current[active, None, :2]
+    out[active] = loc
+    return out
