@@ -1,4 +1,4 @@
-"""Check the official oracle against every reference in ../shared/reference (or $MPS_OPT_SHARED/reference).
+"""Check the official oracle against every reference in $MPS_OPT_SHARED/reference (default: a folder shared/ beside the repository).
 
 Runs mps_opt.official.evaluate_official for each reference JSON and each config in it and
 compares every field to 1e-5. Takes 2-3 minutes per (reference, config): 15 calls in all.

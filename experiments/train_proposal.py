@@ -1,6 +1,6 @@
 """Train the learned proposal model and save a checkpoint.
 
-    .venv/bin/python experiments/train_proposal.py --data /work/shared/data/womd \
+    .venv/bin/python experiments/train_proposal.py --data $MPS_OPT_SHARED/data/womd \
         --out mps_opt/assets/proposal_learned.pt --epochs 15
 
 --data takes TFRecord / JSON scenario files or directories (searched recursively for

@@ -1,6 +1,6 @@
 """Lowering of trajectory problems to backend-neutral QPs.
 
-The smoothing problem (f_M, f_G, f_L, f_A of MISSION.md, defined once by
+The smoothing problem (f_M, f_G, f_L, f_A, defined once by
 :func:`mps_opt.factors.smooth.axis_operator`) of one trajectory is linear least
 squares ``E(x) = sum_r w_r (J x - b)_r^2`` in the 4F states; as a QP that is
 ``P = 2 J'WJ``, ``q = -2 J'W b``, ``constant = b'Wb`` so that ``0.5 x'Px + q'x + constant``

@@ -9,8 +9,8 @@ Cases:
   ``--scenario`` files, the bundled scenario and the shared TFRecords.
 - PATH a scenario file or directory: synthetic rollouts (logged future plus random drift,
   :func:`mps_opt.metrics.synthetic.log_drift_rollouts`, seed ``--seed``).
-- ``--official-seconds-from REF`` (reference JSONs, or directories of them, such as
-  ``../shared/reference``): the rollouts stored next to each JSON, with the official values
+- ``--official-seconds-from REF`` (reference JSONs, or directories of them, as
+  the official package wrote them): the rollouts stored next to each JSON, with the official values
   and ``_seconds`` read from it instead of re-running the official code.
 Default (no PATH, no ``--official-seconds-from``): the bundled scenario plus the shared
 TFRecords with synthetic rollouts. Other cases run the official code (minutes per case)

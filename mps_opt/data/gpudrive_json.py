@@ -1,7 +1,7 @@
 """GPUDrive / Nocturne JSON scenarios -> :class:`Scenario`.
 
 The files were converted from WOMD by those projects and differ in what they carry
-(see ``../shared/data/README.md``); this reader detects each variant:
+(some hold z, height, type and ids, some not; headings in degrees or radians); this reader detects each variant:
 
 - ``objects[i]``: per-step ``position`` {x, y[, z]}, ``velocity`` {x, y}, ``heading``,
   ``valid``; per-object ``length``, ``width`` and optionally ``height``, ``type``, ``id``.

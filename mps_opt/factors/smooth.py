@@ -1,7 +1,7 @@
 """The smooth factors f_M, f_G, f_L, f_A: their one definition, energies and linear maps.
 
 For one trajectory with states s^t = [x, y, vx, vy], t = 1..F, anchors a^t, goal g and
-the known current state s^0 (MISSION.md section 2):
+the known current state s^0 (README, "The model"):
 
 - f_M  r = s_xy^t - a^t,                                  t = 1..F-1
 - f_G  r = s_xy^F - g

@@ -125,7 +125,7 @@ def evaluate_official(scenario, rollouts, config: OfficialConfig = "2024",
     :class:`mps_opt.rollouts.Rollouts` or a ``ScenarioRollouts`` proto.
 
     Returns the proto's field names (``metametric``, ``linear_speed_likelihood``, ...,
-    as in ``../shared/reference/*.json``) plus ``_package`` (version that scored it, as a
+    as in the reference JSON files the official package produced) plus ``_package`` (version that scored it, as a
     string) and ``_seconds`` (wall time of the official call).
     """
     if config not in _CONFIG_FILES:

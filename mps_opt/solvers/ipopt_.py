@@ -12,7 +12,7 @@ default ordering on these banded problems (the pip CasADi ships MUMPS only, no H
 
 The NLP objective (``TrajectoryNLP``), per agent i of the candidate and step t:
 
-- the smoothing factors f_M, f_G, f_L, f_A exactly as MISSION.md;
+- the smoothing factors f_M, f_G, f_L, f_A exactly as mps_opt.factors.smooth defines them;
 - f_O: ``w_O * smax_p(phi_i^t(e_p))^2`` over the given road-edge points e_p, and
 - f_C: ``w_C * smax_k(phi_i^t(c_jk^t))^2`` for each listed pair (i, j, t) over the 9
   box points c_jk of agent j,
