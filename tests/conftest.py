@@ -31,6 +31,15 @@ def real_scenario():
 
 
 @pytest.fixture(scope="session")
+def real_history(real_scenario):
+    """The SceneHistory of the real scenario's sim agents, two rollouts."""
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.scene import initial_history
+
+    return initial_history(real_scenario, sim_agent_indices(real_scenario), 2)
+
+
+@pytest.fixture(scope="session")
 def shared():
     if SHARED is None:
         pytest.skip("../shared (real WOMD data and references) is not available")

@@ -15,7 +15,7 @@ from mps_opt.lowering import smoothing_energy, smoothing_solution_dense
 from mps_opt.problems import ProblemClass
 from mps_opt.solvers import registry
 
-from .conftest import (backend_params, make_backend, random_smoothing, real_smoothing,
+from solvers.common import (backend_params, make_backend, random_smoothing, real_smoothing,
                        relative_deviation)
 from .scenes import line, make_scene, proposals_from
 
@@ -136,7 +136,7 @@ def test_real_scene_limits_hold():
     from mps_opt.proposals.constant_velocity import ConstantVelocityProposal
     from mps_opt.scene import initial_history
 
-    from .conftest import REAL
+    from solvers.common import REAL
 
     sc = load_scenario(REAL)
     hist = initial_history(sc, sim_agent_indices(sc), 1)

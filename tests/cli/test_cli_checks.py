@@ -15,7 +15,7 @@ import pytest
 
 from mps_opt.cli import main
 
-from .scenes import REAL, SMALL, TESTS_DATA, proto_of, real, shard, write_records
+from corrupt_scenes import REAL, SMALL, TESTS_DATA, proto_of, real, shard, write_records
 
 JSON = TESTS_DATA / "gpudrive_tfrecord-00000-of-01000_222.json"
 REPO = Path(__file__).resolve().parents[2]

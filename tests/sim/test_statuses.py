@@ -5,6 +5,7 @@ stop a rollout."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from mps_opt.rollouts import read_rollouts
 from mps_opt.sim.config import resolve_run_config
 from mps_opt.sim.runner import run_many
 
-from .scenes import TESTS_DATA
+TESTS_DATA = Path(__file__).resolve().parents[1] / "data"
 
 SCENE = TESTS_DATA / "gpudrive_tfrecord-00000-of-01000_222.json"
 SIM = {"rollouts": 2, "candidates": 3, "horizon": 10, "steps": 30}

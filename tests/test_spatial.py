@@ -16,7 +16,7 @@ from mps_opt.factors import FieldParams, RoadEdgeIndex, gaussian_field, obstacle
 from mps_opt.formulations._road_edges import road_edge_grid
 from mps_opt.spatial import MAX_RESAMPLED_SEGMENT, STRIDE, OccupiedCells, segment_steps
 
-from .scenes import FAR, real, with_far_road_edge
+from corrupt_scenes import FAR, real, with_far_road_edge
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -123,7 +123,7 @@ def test_far_map_runs_in_bounded_memory(tmp_path):
     (2.0e7, "beyond +-1e+07 m"),
 ])
 def test_corrupt_map_geometry_is_one_line_naming_file_feature_and_field(tmp_path, bad, problem):
-    from .scenes import proto_of, write_records
+    from corrupt_scenes import proto_of, write_records
 
     sc = real()
     proto = proto_of(sc)

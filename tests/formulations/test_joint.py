@@ -231,7 +231,7 @@ def test_scp_real_scene_leaves_only_logged_overlaps():
     from mps_opt.proposals.lane_graph import LaneGraphProposal
     from mps_opt.scene import initial_history
 
-    from .conftest import REAL
+    from solvers.common import REAL
 
     sc = load_scenario(REAL)
     hist = initial_history(sc, sim_agent_indices(sc), 1)

@@ -1,4 +1,5 @@
-"""Small scenes built in the tests: the bundled real scenario with corrupt geometry."""
+"""Small scenes built in the tests: the bundled real scenario with corrupt geometry (used
+by the CLI, spatial-index and status tests)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 from mps_opt.data import load_scenario
 from mps_opt.data.types import Polyline
 
-TESTS_DATA = Path(__file__).resolve().parents[1] / "data"
+TESTS_DATA = Path(__file__).resolve().parent / "data"
 REAL = TESTS_DATA / "637f20cafde22ff8.tfrecord"
 FAR = 4.0e6  # m: 4000 km
 

@@ -2,7 +2,7 @@
 float32 and float64: agreement with an independent dense reference and with each other,
 known optima to float64 precision, one-step Gauss-Newton, bad input as a status with a
 finite fallback. What every least-squares backend must do is in
-tests/core_opt/test_conformance.py."""
+tests/solvers/test_conformance.py."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from mps_opt.problems import ProblemClass
 from mps_opt.solvers.registry import (all_backends, backend_class, get_backend,
                                       problem_classes)
 
-from .conftest import dense_reference, random_problem
+from .common import dense_reference_nd as dense_reference, random_problem
 
 
 def native_backends(prefix: str = "") -> list:

@@ -1,9 +1,9 @@
 """Benchmark of the core-opt backends and joint formulations (a script, not a test).
 
-    .venv/bin/python tests/core_opt/bench_core_opt.py smoothing   # N=50, J=60, F=80
-    .venv/bin/python tests/core_opt/bench_core_opt.py scp [K]      # real 50-agent scene
-    .venv/bin/python tests/core_opt/bench_core_opt.py nlp [K]
-    .venv/bin/python tests/core_opt/bench_core_opt.py constrained [K] [solver[:families] ...]
+    .venv/bin/python tests/formulations/bench_core_opt.py smoothing   # N=50, J=60, F=80
+    .venv/bin/python tests/formulations/bench_core_opt.py scp [K]      # real 50-agent scene
+    .venv/bin/python tests/formulations/bench_core_opt.py nlp [K]
+    .venv/bin/python tests/formulations/bench_core_opt.py constrained [K] [solver[:families] ...]
         # constrained_qp, J=60: one refine() per setting (default: clarabel without
         # family screening = the original path, clarabel, batched_ipm); for K <= 4 also
         # the agreement of every trajectory's states with the first setting

@@ -11,7 +11,7 @@ from mps_opt.formulations import load_formulation
 from mps_opt.problems import SmoothingProblem
 from mps_opt.proposals.base import ProposalSet
 
-from .conftest import dense_reference
+from solvers.common import dense_reference
 
 J, F = 4, 20
 

@@ -17,8 +17,8 @@ from mps_opt.problems import QuadraticProgram, SmoothingProblem, SolveStatus
 from mps_opt.solvers import registry
 from mps_opt.solvers.batched_ipm import _band_cholesky, _band_solve
 
-from .conftest import dense_reference, random_smoothing, real_smoothing, relative_deviation
-from .test_constrained_qp import _limits_problem, _reference
+from .common import dense_reference, random_smoothing, real_smoothing, relative_deviation
+from formulations.test_constrained_qp import _limits_problem, _reference
 
 TOL = 1e-4
 
@@ -73,7 +73,7 @@ def test_constrained_problem_agrees_with_clarabel_and_limits_hold():
 def test_real_scene_constrained_qps_agree_with_clarabel():
     # lane_graph proposals on the real scene: the trajectories whose unconstrained
     # optimum breaks a limit (mostly acceleration), solved both ways
-    from .bench_core_opt import scene
+    from formulations.bench_core_opt import scene
 
     sc, hist, props = scene(1, 3, F=40)
     batch = prepare(hist, props, 0.1)
@@ -96,7 +96,7 @@ def test_real_scene_constrained_qps_agree_with_clarabel():
 
 
 def test_family_screening_gives_the_same_states():
-    from .bench_core_opt import scene
+    from formulations.bench_core_opt import scene
 
     sc, hist, props = scene(1, 3, F=40)
     batch = prepare(hist, props, 0.1)
@@ -160,7 +160,7 @@ def test_wide_band_goes_to_fallback():
 
 @pytest.mark.parametrize("name", ["batched_ipm"])
 def test_formulation_preset_runs_with_backend(name):
-    from .test_constrained_qp import _road_scene
+    from formulations.test_constrained_qp import _road_scene
     from mps_opt.formulations.constrained_qp import ConstrainedQP
 
     sc, hist, props = _road_scene()

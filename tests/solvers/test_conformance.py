@@ -20,7 +20,7 @@ from mps_opt.problems import (ProblemClass, QuadraticProgram, SmoothingProblem, 
                               TrajectoryNLP)
 from mps_opt.solvers import registry
 
-from .conftest import (REPO_ROOT, WRAPPERS, backend_params, dense_reference, make_backend,
+from .common import (REPO_ROOT, WRAPPERS, backend_params, dense_reference, make_backend,
                        random_smoothing, real_smoothing, relative_deviation)
 
 TOL = 1e-4

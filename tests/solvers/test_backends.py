@@ -16,7 +16,7 @@ from mps_opt.problems import ProblemClass, SmoothingProblem, SolveStatus
 from mps_opt.solvers import registry
 from mps_opt.solvers._qp import QPBackendBase
 
-from .conftest import (REPO_ROOT, backend_params, make_backend, random_smoothing,
+from .common import (REPO_ROOT, backend_params, make_backend, random_smoothing,
                        relative_deviation)
 
 TOL = 1e-4
