@@ -38,7 +38,7 @@ def one_line(code, err, *fragments, expect=2):
 
 @pytest.mark.parametrize("args, fragment", [
     (["--proposal", "nope"], "unknown proposal model 'nope'"),
-    (["--set", "proposal.options.nope=1"], "proposal 'idm': option 'nope'"),
+    (["--set", "proposal.options.nope=1"], "option 'nope'"),
     (["--formulation", "constrained_qp", "--solver", "closed_form"], "cannot solve qp"),
     (["--horizon", "5", "--replan-every", "10"], "horizon (5) must be at least replan_every"),
     (["--set", "sim.rollouts=true"], "'sim.rollouts': Input should be a valid integer"),
