@@ -19,6 +19,7 @@ import pytest
 from mps_opt.data.types import Lane, Polyline, RoadMap, Scenario, Tracks, TrafficLights
 from mps_opt.factors.graph import prepare
 from mps_opt.formulations.base import Refinement
+from mps_opt.build import build_formulation
 from mps_opt.formulations.two_step import TwoStep, TwoStepConfig
 from mps_opt.metrics.collisions import collision_report
 from mps_opt.proposals.base import ProposalSet
@@ -84,10 +85,11 @@ class Recorder:
 
 
 def reference_two_step(formulation) -> TwoStep:
-    """two_step (closed form) with the formulation's own weights, fields and dt."""
+    """two_step (closed form) with the formulation's own weights and fields."""
     cfg = formulation.config.model_dump()
     keep = {k: v for k, v in cfg.items() if k in TwoStepConfig.model_fields}
-    return TwoStep(TwoStepConfig(**{**keep, "name": "two_step", "solver": "closed_form"}))
+    return build_formulation(TwoStepConfig(**{**keep, "name": "two_step",
+                                              "solver": "closed_form"}))
 
 
 def smoothing(energies: dict) -> np.ndarray:
