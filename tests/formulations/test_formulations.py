@@ -9,6 +9,7 @@ from mps_opt.cli.bench_solvers import cv_like_anchors
 from mps_opt.factors import FACTOR_TYPES
 from mps_opt.build import load_formulation
 from mps_opt.problems import SmoothingProblem
+from mps_opt.scene import STEP_SECONDS
 from mps_opt.proposals.base import ProposalSet
 
 from solvers.common import dense_reference
@@ -52,7 +53,7 @@ def test_two_step_on_real_scene(real_history, solver):
     k = np.arange(K)
     present = np.isfinite(real_history.current_state).all(-1)
     assert present.any()
-    weights = f.config.weights.smoothing(f.config.dt)
+    weights = f.config.weights.smoothing(STEP_SECONDS)
     chosen = SmoothingProblem(p.anchors[k, r.chosen][present], p.goals[k, r.chosen][present],
                               real_history.current_state[present], weights)
     optimum = dense_reference(chosen)
