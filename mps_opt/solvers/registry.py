@@ -67,6 +67,9 @@ BACKENDS: tuple[BackendSpec, ...] = (
     # perf: batched interior point in numpy for many small banded QPs (constrained_qp)
     BackendSpec("batched_ipm", "mps_opt.solvers.batched_ipm", "BatchedIpmBackend",
                 frozenset({_LS, _QP}), requires=("scipy",)),
+    # perf: batched primal-dual active set for many small QPs sharing P (constrained_qp)
+    BackendSpec("active_set", "mps_opt.solvers.active_set", "ActiveSetBackend",
+                frozenset({_LS, _QP}), requires=("scipy",)),
     # tests: wraps another backend and fails a seeded fraction of its solves; it solves
     # what its inner backend solves (no classes here: never listed as a capable backend)
     BackendSpec("faulty", "mps_opt.solvers.faulty", "FaultyBackend", frozenset()),

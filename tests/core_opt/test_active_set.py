@@ -1,0 +1,149 @@
+"""active_set (batched dual active set on QPs sharing P) agrees with clarabel to 1e-4
+relative on the constrained smoothing problems and the real scene's QPs, reaches known
+optima, and hands infeasible / unfinished / unsupported items to the fallback with the
+re-solves counted."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from mps_opt.factors.graph import prepare
+from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
+from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_constrained
+from mps_opt.presets import load_preset
+from mps_opt.problems import ProblemClass, QuadraticProgram, SmoothingProblem, SolveStatus
+from mps_opt.solvers import registry
+
+from .conftest import relative_deviation
+from .test_constrained_qp import _limits_problem, _reference
+
+TOL = 1e-4
+
+
+def _as(**opts):
+    return registry.get_backend("active_set", **opts)
+
+
+def test_registered_with_a_preset():
+    assert "active_set" in registry.backends_for(ProblemClass.QP)
+    be = registry.build_backend(load_preset("solver", "active_set"))
+    assert be.config.fallback == "clarabel" and be.config.retry_failed
+
+
+def test_smoothing_equals_closed_form():
+    # a smoothing problem lowers to a QP without rows: the unconstrained optimum
+    from .conftest import real_smoothing
+
+    real = real_smoothing(F=30)
+    res = _as().solve(real)
+    cf = registry.get_backend("closed_form", dtype="float64").solve(real).solution
+    assert res.status == SolveStatus.OPTIMAL
+    assert relative_deviation(res.solution, cf, real.current) < 1e-8
+
+
+def test_known_optima_and_bad_input():
+    # min 0.5|x|^2 + q'x  s.t.  x1 + x2 <= 1, x2 >= 0.3
+    qp = QuadraticProgram(P=sp.eye(2), q=np.array([[-1.0, -1.0], [-2.0, 0.0], [0.5, 0.5],
+                                                   [np.nan, 0.0]]),
+                          A=sp.csc_matrix(np.array([[1.0, 1.0], [0.0, 1.0]])),
+                          l=np.array([-np.inf, 0.3]), u=np.array([1.0, np.inf]))
+    res = _as(retry_failed=False).solve(qp)
+    np.testing.assert_allclose(res.solution[:3], [[0.5, 0.5], [0.7, 0.3], [-0.5, 0.3]],
+                               atol=1e-9)
+    assert list(res.statuses) == [SolveStatus.OPTIMAL] * 3 + [SolveStatus.INVALID_INPUT]
+    assert res.extras["resolved"] == {}
+
+
+def test_equality_and_degenerate_rows():
+    # x1 + x2 = 1 (equality, any sign), the same upper row x1 <= 0.25 twice and a row
+    # dependent on both: at the optimum (0.25, 0.75) of q = (-3, 0) all four are tight
+    A = sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 0.0], [1.0, 0.0], [2.0, 1.0]]))
+    qp = QuadraticProgram(P=sp.eye(2), q=np.array([[0.0, -1.0], [-3.0, 0.0], [1.0, 1.0]]),
+                          A=A, l=np.array([1.0, -np.inf, -np.inf, -np.inf]),
+                          u=np.array([1.0, 0.25, 0.25, 1.25]))
+    res = _as(retry_failed=False).solve(qp)
+    assert all(s == SolveStatus.OPTIMAL for s in res.statuses), res.statuses
+    ref = registry.get_backend("clarabel").solve(qp).solution
+    np.testing.assert_allclose(res.solution, ref, atol=1e-7)
+    np.testing.assert_allclose(res.solution, [[0.0, 1.0], [0.25, 0.75], [0.25, 0.75]],
+                               atol=1e-9)
+
+
+def test_constrained_problem_agrees_with_clarabel_and_limits_hold():
+    pr, lim = _limits_problem()
+    qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
+    res = _as(retry_failed=False).solve(qp)  # every item by the active set itself
+    assert res.status == SolveStatus.OPTIMAL, res.extras
+    assert relative_deviation(res.solution, _reference(pr, lim), pr.current) < TOL
+    v = violations(res.solution, pr.current, dt=0.1, **lim)
+    assert max(x.max() for x in v.values()) < 1e-6
+
+
+def test_unfinished_items_go_to_the_fallback_and_are_counted():
+    pr, lim = _limits_problem()
+    qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
+    alone = _as(retry_failed=False, max_iter=2).solve(qp)
+    unfinished = sum(s == SolveStatus.MAX_ITERATIONS for s in alone.statuses)
+    assert unfinished > 0
+    res = _as(max_iter=2).solve(qp)
+    assert res.extras["resolved"] == {"max_iterations->clarabel": unfinished}
+    assert all(s == SolveStatus.OPTIMAL for s in res.statuses)
+    assert relative_deviation(res.solution, _reference(pr, lim), pr.current) < TOL
+
+
+def test_infeasible_items_are_statuses():
+    # item 0: x1 >= 1 and x1 <= -1; item 1: feasible (x1 in [-1, 1])
+    qp = QuadraticProgram(P=sp.eye(2), q=np.zeros((2, 2)),
+                          A=sp.csc_matrix(np.array([[1.0, 0.0], [1.0, 0.0]])),
+                          l=np.array([[1.0, -np.inf], [-1.0, -np.inf]]),
+                          u=np.array([[np.inf, -1.0], [np.inf, 1.0]]))
+    alone = _as(retry_failed=False).solve(qp)
+    assert not alone.statuses[0].ok and alone.statuses[1] == SolveStatus.OPTIMAL
+    retried = _as().solve(qp)  # the fallback (clarabel) proves infeasibility
+    assert retried.statuses[0] == SolveStatus.INFEASIBLE
+    assert retried.statuses[1] == SolveStatus.OPTIMAL
+    assert sum(retried.extras["resolved"].values()) == 1
+
+
+def test_unsupported_problems_go_to_the_fallback_whole():
+    # P only positive semidefinite: the dense inverse does not exist
+    qp = QuadraticProgram(P=sp.csc_matrix(np.diag([1.0, 0.0])), q=np.array([0.0, 1.0]),
+                          A=sp.csc_matrix(np.array([[0.0, 1.0]])), l=np.array([-2.0]),
+                          u=np.array([np.inf]))
+    res = _as().solve(qp)
+    assert res.backend == "active_set->clarabel"
+    np.testing.assert_allclose(res.solution, [0.0, -2.0], atol=1e-6)
+    with pytest.raises(Exception, match="not positive definite"):
+        _as(fallback="no_such_backend").solve(qp)
+
+
+@pytest.fixture(scope="module")
+def real_case():
+    from .bench_core_opt import scene
+
+    sc, hist, props = scene(1, 3, F=40)
+    batch = prepare(hist, props, 0.1)
+    K, J, N, F = batch.shape
+    smooth = registry.get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
+        anchors=batch.anchors, goals=batch.goals,
+        current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
+        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
+    return hist, batch, np.asarray(smooth)
+
+
+@pytest.mark.parametrize("families", [False, True])
+def test_real_scene_constrained_qps_agree_with_clarabel(real_case, families):
+    # lane_graph proposals on the real scene: the trajectories whose unconstrained
+    # optimum breaks a limit, solved both ways (every row at once, and the family pass)
+    hist, batch, smooth = real_case
+    K, J, N, F = batch.shape
+    cfg = ConstrainedQPConfig(screen_families=families)
+    a, ca, fa, _, na = solve_constrained(cfg, registry.get_backend("clarabel"), batch, hist,
+                                         smooth)
+    b, cb, fb, _, nb = solve_constrained(cfg, _as(retry_failed=False), batch, hist, smooth)
+    assert na == nb and na > 5  # limits bind on the real scene
+    assert fa == fb == 0 and cb == ca  # every QP verified optimal by the active set
+    cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
+    assert relative_deviation(b, a, cur) < TOL
