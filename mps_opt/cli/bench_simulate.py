@@ -16,7 +16,9 @@ def register(sub) -> None:
     p.add_argument("--formulation", default=None,
                    help="a formulation, or several separated by commas (timed side by side; "
                         "ratios to the first); FORMULATION+PROPOSAL picks a proposal model "
-                        "for that entry, e.g. two_step+lane_graph,factorized+idm")
+                        "for that entry, e.g. two_step+lane_graph,factorized+idm, and "
+                        "FORMULATION@SOLVER its solver preset, e.g. "
+                        "two_step,constrained_qp@clarabel,constrained_qp@active_set")
     p.add_argument("--solver")
     p.add_argument("--proposal", help="default: the run default (see mps-opt simulate)")
     p.add_argument("--rollouts", type=int, default=32)
@@ -36,15 +38,17 @@ def run(args) -> int:
     entries = [n.strip() for n in (args.formulation or "").split(",") if n.strip()] or [""]
     sims = []
     for entry in entries:
+        entry, _, solver = entry.partition("@")
         name, _, proposal = entry.partition("+")
+        solver = solver or (args.solver if len(entries) == 1 else None)
         config = resolve_run_config(
-            formulation=name or None, solver=args.solver if len(entries) == 1 else None,
+            formulation=name or None, solver=solver or None,
             proposal=proposal or args.proposal,
             sim={"rollouts": args.rollouts, "candidates": args.candidates,
                  "replan_every": args.replan_every},
             overrides=parse_overrides(args.overrides))
         sims.append((config, Simulator(config)))
-    names = [f"{c.formulation['name']}+{c.proposal.name}" for c, _ in sims]
+    names = [f"{c.formulation['name']}+{c.proposal.name}@{c.solver['name']}" for c, _ in sims]
     rows = []
     for f in scenario_files(args.paths or [str(BUNDLED_SCENARIO)]):
         for scenario in iter_scenarios(f):
@@ -80,7 +84,8 @@ def run(args) -> int:
                     "refine s", "score s", f"x {names[0]}"):
             table.add_column(col, justify="right")
         for r in sorted(rows, key=lambda r: r["agents"]):
-            table.add_row(r["scenario_id"], str(r["agents"]), f"{r['formulation']}+{r['proposal']}",
+            table.add_row(r["scenario_id"], str(r["agents"]),
+                          f"{r['formulation']}+{r['proposal']}@{r['solver']}",
                           f"{r['seconds']:.2f}", f"{r['cpu_seconds']:.2f}",
                           f"{r['proposal_seconds']:.2f}", f"{r['refine_seconds']:.2f}",
                           f"{r['score_seconds']:.2f}", f"{r['ratio']:.2f}")

@@ -20,3 +20,13 @@ def test_bench_simulate_side_by_side():
     assert rows[0]["ratio"] == 1.0
     assert abs(rows[1]["ratio"] - rows[1]["seconds"] / rows[0]["seconds"]) < 0.01
     assert len({r["scenario_id"] for r in rows}) == 1 and rows[0]["agents"] > 1
+
+
+def test_bench_simulate_entries_pick_their_solver():
+    out = subprocess.run([sys.executable, "-m", "mps_opt", "bench", "simulate", str(SCENE),
+                          "--formulation", "constrained_qp@clarabel,constrained_qp+idm@active_set",
+                          "--rollouts", "1", "--candidates", "4", "--json"],
+                         capture_output=True, text=True, check=True)
+    rows = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert [(r["formulation"], r["proposal"], r["solver"]) for r in rows] == [
+        ("constrained_qp", "idm", "clarabel"), ("constrained_qp", "idm", "active_set")]
