@@ -41,6 +41,14 @@ normals). Items are grouped by |W| (padded to a multiple of 8) so that one batch
 Not handled here (the whole call goes to the fallback, its backend reported as
 ``active_set-><fallback>``): per-item P values, a P that is not positive definite, more
 than ``max_variables`` variables or more than ``max_rows`` one-sided rows.
+
+Measured (tests/core_opt/bench_qp_backends.py 1 60: the QPs of one constrained_qp call on
+the bundled scene, 886 relaxed QPs with 640 rows + 118 with 1360 rows; shared, loaded
+2-core machine): every QP verified optimal, no fallback, same objective as clarabel to
+7e-10 relative, in about clarabel's time (27.8 s vs 27.2 s). The method needs one pass
+per row added or dropped (mean 26 passes on the relaxed QPs, 111 on the full ones, up
+to ~330), and a pass costs O(n^2 + |W|^2) per item in numpy; a primal-dual active-set
+variant with all changes at once (few, larger solves) cycled on ~45% of these QPs.
 """
 
 from __future__ import annotations

@@ -123,8 +123,8 @@ def daqp_dense(qp):
 
 
 SOLVERS = {"clarabel": backend("clarabel"),
-           "batched_ipm": backend("batched_ipm", retry_failed=False),
-           "active_set": backend("active_set", retry_failed=False),
+           "batched_ipm": backend("batched_ipm"),  # its preset: unfinished items re-solved
+           "active_set": backend("active_set"),
            "proxsuite": proxsuite_batch, "piqp": piqp_sparse, "daqp": daqp_dense}
 
 
