@@ -75,6 +75,9 @@ BACKENDS: tuple[BackendSpec, ...] = (
     # perf: batched interior point in numpy for many small banded QPs (constrained_qp)
     BackendSpec("batched_ipm", "mps_opt.solvers.batched_ipm", "BatchedIpmBackend",
                 requires=("scipy",)),
+    # perf: batched primal-dual active set for many small QPs sharing P (constrained_qp)
+    BackendSpec("active_set", "mps_opt.solvers.active_set", "ActiveSetBackend",
+                requires=("scipy",)),
     # tests: wraps another backend and fails a seeded fraction of its solves; its class
     # declares no problem classes (an instance solves what its inner backend solves), so
     # it is never listed as a capable backend
