@@ -42,7 +42,7 @@ Not handled here (the whole call goes to the fallback, its backend reported as
 ``active_set-><fallback>``): per-item P values, a P that is not positive definite, more
 than ``max_variables`` variables or more than ``max_rows`` one-sided rows.
 
-Measured (tests/core_opt/bench_qp_backends.py 1 60: the QPs of one constrained_qp call on
+Measured (tests/solvers/bench_qp_backends.py 1 60: the QPs of one constrained_qp call on
 the bundled scene, 886 relaxed QPs with 640 rows + 118 with 1360 rows; shared, loaded
 2-core machine): every QP verified optimal, no fallback, same objective as clarabel to
 7e-10 relative, in about clarabel's time (27.8 s vs 27.2 s). The method needs one pass
