@@ -49,6 +49,9 @@ the bundled scene, 886 relaxed QPs with 640 rows + 118 with 1360 rows; shared, l
 per row added or dropped (mean 26 passes on the relaxed QPs, 111 on the full ones, up
 to ~330), and a pass costs O(n^2 + |W|^2) per item in numpy; a primal-dual active-set
 variant with all changes at once (few, larger solves) cycled on ~45% of these QPs.
+Hence ``max_iter`` 25: the items that need more passes (about 8% of them with idm
+proposals) go to clarabel, which costs less than the numpy tail (one refine, idm, K=1,
+J=60: QP stage 6.9 s at max_iter 25, 12.0 s at 400, clarabel alone 10.7 s).
 """
 
 from __future__ import annotations
@@ -67,7 +70,9 @@ from mps_opt.solvers.registry import SolverConfig
 
 class ActiveSetConfig(SolverConfig):
     name: str = "active_set"
-    max_iter: int = 400  # passes (one row added or dropped each) before the fallback
+    # passes (one row added or dropped each) before the fallback: the few items with
+    # long sets are cheaper in clarabel than in further numpy passes (measured)
+    max_iter: int = 25
     max_active: int = 320  # rows in one working set (the inverse is [rows, rows])
     dependence: float = 1e-10  # a row whose g C g' left after W is below this share of
     # its own is linearly dependent on W (it cannot be added)

@@ -75,7 +75,7 @@ def test_equality_and_degenerate_rows():
 def test_constrained_problem_agrees_with_clarabel_and_limits_hold():
     pr, lim = _limits_problem()
     qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
-    res = _as(retry_failed=False).solve(qp)  # every item by the active set itself
+    res = _as(retry_failed=False, max_iter=400).solve(qp)  # every item by the active set
     assert res.status == SolveStatus.OPTIMAL, res.extras
     assert relative_deviation(res.solution, _reference(pr, lim), pr.current) < TOL
     v = violations(res.solution, pr.current, dt=0.1, **lim)
@@ -143,7 +143,8 @@ def test_real_scene_constrained_qps_agree_with_clarabel(real_case, families):
     cfg = ConstrainedQPConfig(screen_families=families)
     a, ca, fa, _, na = solve_constrained(cfg, registry.get_backend("clarabel"), batch, hist,
                                          smooth)
-    b, cb, fb, _, nb = solve_constrained(cfg, _as(retry_failed=False), batch, hist, smooth)
+    b, cb, fb, _, nb = solve_constrained(cfg, _as(retry_failed=False, max_iter=400), batch,
+                                         hist, smooth)
     assert na == nb and na > 5  # limits bind on the real scene
     assert fa == fb == 0 and cb == ca  # every QP verified optimal by the active set
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
