@@ -191,3 +191,74 @@ class QPBackendBase:
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:  # pragma: no cover
         raise NotImplementedError
+
+
+def qp_items(qp: QuadraticProgram, rows: np.ndarray, batch) -> QuadraticProgram:
+    """The sub-problem of the flat items ``rows`` (per-item arrays sliced, the rest
+    shared; offsets dropped: the caller reads the raw x)."""
+    import dataclasses
+
+    B = int(np.prod(batch)) if batch else 1
+
+    def cut(a):
+        if a is None:
+            return None
+        a = np.asarray(a)
+        if a.ndim <= 1:
+            return a
+        return np.broadcast_to(a, batch + a.shape[len(batch):]).reshape((B,) + a.shape[len(batch):])[rows]
+
+    return dataclasses.replace(qp, q=np.broadcast_to(qp.q, batch + qp.q.shape[-1:]).reshape(B, -1)[rows],
+                               l=np.broadcast_to(qp.l, batch + qp.l.shape[-1:]).reshape(B, -1)[rows],
+                               u=np.broadcast_to(qp.u, batch + qp.u.shape[-1:]).reshape(B, -1)[rows],
+                               A_values=cut(qp.A_values), P_values=cut(qp.P_values),
+                               initial=cut(qp.initial), valid=None, variable_shape=None,
+                               offset=None, constant=None)
+
+
+class FallbackQPBackend(QPBackendBase):
+    """A batched QP backend that hands what it cannot do to another backend
+    (``config.fallback``, e.g. clarabel): whole calls it does not support, and the items
+    it did not finish or verify (counted as ``"<status>-><fallback>"``)."""
+
+    _fallback = None  # the constructed fallback; False once known not to be installed
+
+    def _fallback_backend(self):
+        """The fallback backend, or None when it is not installed (then unsupported
+        calls are refused and unfinished items keep their status)."""
+        if self._fallback is None and self.config.fallback:
+            from mps_opt.errors import BackendUnavailable
+            from mps_opt.solvers.registry import get_backend
+
+            try:
+                self._fallback = get_backend(self.config.fallback)
+            except BackendUnavailable:
+                self._fallback = False
+        return self._fallback or None
+
+    def _whole_to_fallback(self, qp: QuadraticProgram, why: str, cfg, t0: float,
+                           extras: dict | None = None) -> SolveResult:
+        """The whole call solved by the fallback (BackendUnavailable naming ``why`` when
+        it is not installed); reported as ``<name>-><fallback>``."""
+        fb = self._fallback_backend()
+        if fb is None:
+            from mps_opt.errors import BackendUnavailable
+
+            raise BackendUnavailable(f"{self.name}: {why} and the fallback {cfg.fallback!r} "
+                                     f"is not installed")
+        res = fb.solve_qp(qp)
+        more = {"extras": {**res.extras, **extras}} if extras else {}
+        return res.replace(backend=f"{self.name}->{res.backend}",
+                           seconds=time.perf_counter() - t0, **more)
+
+    def _resolve_items(self, qp: QuadraticProgram, retry: np.ndarray, batch, cfg,
+                       x: np.ndarray, statuses: np.ndarray, iters: np.ndarray) -> Counter:
+        """Re-solve the flat items ``retry`` of ``qp`` with the fallback, in place in x
+        [B, n], statuses [B] and iters [B]; returns the ``"<status>-><fallback>"`` counts."""
+        resolved = Counter(f"{SolveStatus(statuses[b]).value}->{cfg.fallback}" for b in retry)
+        res = self._fallback_backend().solve_qp(qp_items(qp, retry, batch))
+        x[retry] = np.asarray(res.solution).reshape(len(retry), x.shape[1])
+        for b, s in zip(retry, np.asarray(res.statuses).reshape(-1)):
+            statuses[b] = SolveStatus(s)
+        iters[retry] = np.maximum(iters[retry], res.iterations)
+        return resolved

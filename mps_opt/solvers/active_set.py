@@ -63,8 +63,8 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from mps_opt.problems import ProblemClass, QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import QPBackendBase, qp_result
+from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
+from mps_opt.solvers._qp import FallbackQPBackend, qp_result
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -470,41 +470,17 @@ def _solve_items(sh: _Shared, q, cfg: ActiveSetConfig):
 _STATUS = [SolveStatus.OPTIMAL, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR]
 
 
-class ActiveSetBackend(QPBackendBase):
+class ActiveSetBackend(FallbackQPBackend):
     """Batched primal-dual active set on QPs with a shared P (see the module docstring)."""
 
     name = "active_set"
     Config = ActiveSetConfig
-    problem_classes = frozenset({ProblemClass.LEAST_SQUARES, ProblemClass.QP})
 
     def __init__(self, config: ActiveSetConfig | None = None, **options):
         self.config = (config or ActiveSetConfig()).with_options(options)
-        self._fallback = None
 
-    def _fallback_backend(self):
-        """The fallback backend, or None when it is not installed (then unsupported
-        calls are refused and unverified items keep their status)."""
-        if self._fallback is None and self.config.fallback:
-            from mps_opt.errors import BackendUnavailable
-            from mps_opt.solvers.registry import get_backend
-
-            try:
-                self._fallback = get_backend(self.config.fallback)
-            except BackendUnavailable:
-                self._fallback = False
-        return self._fallback or None
-
-    def _whole_to_fallback(self, qp: QuadraticProgram, why: str, t0: float) -> SolveResult:
-        fb = self._fallback_backend()
-        if fb is None:
-            from mps_opt.errors import BackendUnavailable
-
-            raise BackendUnavailable(f"active_set: {why} and the fallback "
-                                     f"{self.config.fallback!r} is not installed")
-        res = fb.solve_qp(qp)
-        return res.replace(backend=f"{self.name}->{res.backend}",
-                           seconds=time.perf_counter() - t0,
-                           extras={**res.extras, "unsupported": why})
+    def _unsupported(self, qp: QuadraticProgram, why: str, cfg, t0: float) -> SolveResult:
+        return self._whole_to_fallback(qp, why, cfg, t0, extras={"unsupported": why})
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
         cfg = self.config.with_options(kw) if kw else self.config
@@ -515,9 +491,9 @@ class ActiveSetBackend(QPBackendBase):
         item = lambda a, k: np.ascontiguousarray(  # noqa: E731
             np.broadcast_to(a, batch + a.shape[-1:]).reshape(B, k)) if a is not None else None
         if qp.P_values is not None:
-            return self._whole_to_fallback(qp, "per-item P values", t0)
+            return self._unsupported(qp, "per-item P values", cfg, t0)
         if n > cfg.max_variables:
-            return self._whole_to_fallback(qp, f"{n} variables > max_variables", t0)
+            return self._unsupported(qp, f"{n} variables > max_variables", cfg, t0)
         q = item(qp.q, n)
         l = item(qp.l, m)
         u = item(qp.u, m)
@@ -528,7 +504,7 @@ class ActiveSetBackend(QPBackendBase):
             # C = P^-1 through the Cholesky factor (P positive definite is required)
             C = scipy.linalg.cho_solve(scipy.linalg.cho_factor(Pd, lower=True), np.eye(n))
         except (np.linalg.LinAlgError, ValueError):
-            return self._whole_to_fallback(qp, "P is not positive definite", t0)
+            return self._unsupported(qp, "P is not positive definite", cfg, t0)
         C = 0.5 * (C + C.T)
         valid = np.ones(B, bool) if qp.valid is None else \
             np.broadcast_to(qp.valid, batch).reshape(-1).copy()
@@ -548,7 +524,7 @@ class ActiveSetBackend(QPBackendBase):
         if len(todo):
             rows = _Rows(qp, None if Av is None else Av[todo], l[todo], u[todo])
             if rows.mg > cfg.max_rows:
-                return self._whole_to_fallback(qp, f"{rows.mg} one-sided rows > max_rows", t0)
+                return self._unsupported(qp, f"{rows.mg} one-sided rows > max_rows", cfg, t0)
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
                 if rows.mg:
                     xs, _, st, it = _solve_items(_Shared(Pd, C, rows), q[todo], cfg)
@@ -562,14 +538,7 @@ class ActiveSetBackend(QPBackendBase):
         retry = np.array([b for b in todo if statuses[b] != SolveStatus.OPTIMAL], np.int64)
         resolved: Counter = Counter()
         if len(retry) and cfg.retry_failed and self._fallback_backend() is not None:
-            from mps_opt.solvers.batched_ipm import _items
-
             # the items the active set did not verify go to the fallback backend
-            resolved.update(f"{SolveStatus(statuses[b]).value}->{cfg.fallback}" for b in retry)
-            res = self._fallback_backend().solve_qp(_items(qp, retry, batch))
-            x[retry] = np.asarray(res.solution).reshape(len(retry), n)
-            for b, s in zip(retry, np.asarray(res.statuses).reshape(-1)):
-                statuses[b] = SolveStatus(s)
-            iters[retry] = np.maximum(iters[retry], res.iterations)
+            resolved = self._resolve_items(qp, retry, batch, cfg, x, statuses, iters)
         return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
                          resolved=dict(resolved))

@@ -53,7 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import QPBackendBase, qp_result
+from mps_opt.solvers._qp import FallbackQPBackend, qp_result
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -405,7 +405,7 @@ def _solve_chunk(ch: _Chunk, x0: np.ndarray, cfg: BatchedIpmConfig, tail_ok: boo
 _STATUS = [SolveStatus.OPTIMAL, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR]
 
 
-class BatchedIpmBackend(QPBackendBase):
+class BatchedIpmBackend(FallbackQPBackend):
     """Batched interior point on banded QPs (see the module docstring)."""
 
     name = "batched_ipm"
@@ -413,20 +413,6 @@ class BatchedIpmBackend(QPBackendBase):
 
     def __init__(self, config: BatchedIpmConfig | None = None, **options):
         self.config = (config or BatchedIpmConfig()).with_options(options)
-        self._fallback = None
-
-    def _fallback_backend(self):
-        """The fallback backend, or None when it is not installed (then wide patterns are
-        refused and unfinished items keep their status)."""
-        if self._fallback is None and self.config.fallback:
-            from mps_opt.errors import BackendUnavailable
-            from mps_opt.solvers.registry import get_backend
-
-            try:
-                self._fallback = get_backend(self.config.fallback)
-            except BackendUnavailable:
-                self._fallback = False
-        return self._fallback or None
 
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
         cfg = self.config.with_options(kw)
@@ -453,16 +439,8 @@ class BatchedIpmBackend(QPBackendBase):
             Av = np.ascontiguousarray(Av[:, vary]) if vary.any() else None
         pat = _Pattern(qp, vary, Pv is not None)
         if pat.bandwidth > cfg.max_bandwidth or (0 < B < cfg.min_batch and cfg.fallback):
-            fb = self._fallback_backend()
-            if fb is None:
-                from mps_opt.errors import BackendUnavailable
-
-                raise BackendUnavailable(
-                    f"batched_ipm: bandwidth {pat.bandwidth} > max_bandwidth "
-                    f"{cfg.max_bandwidth} and the fallback {cfg.fallback!r} is not installed")
-            res = fb.solve_qp(qp)
-            return res.replace(backend=f"{self.name}->{res.backend}",
-                               seconds=time.perf_counter() - t0)
+            return self._whole_to_fallback(
+                qp, f"bandwidth {pat.bandwidth} > max_bandwidth {cfg.max_bandwidth}", cfg, t0)
         valid = np.ones(B, bool) if qp.valid is None else \
             np.broadcast_to(qp.valid, batch).reshape(-1).copy()
         finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
@@ -508,14 +486,8 @@ class BatchedIpmBackend(QPBackendBase):
         resolved: Counter = Counter()
         if retry and cfg.retry_failed and self._fallback_backend() is not None:
             # the few items the interior point did not finish go to the fallback backend
-            retry = np.array(retry)
-            resolved.update(f"{SolveStatus(statuses[b]).value}->{cfg.fallback}" for b in retry)
-            sub = _items(orig, retry, batch)
-            res = self._fallback_backend().solve_qp(sub)
-            x[retry] = np.asarray(res.solution).reshape(len(retry), n)
-            for b, st in zip(retry, np.asarray(res.statuses).reshape(-1)):
-                statuses[b] = SolveStatus(st)
-            iters[retry] = np.maximum(iters[retry], res.iterations)
+            resolved = self._resolve_items(orig, np.array(retry), batch, cfg, x, statuses,
+                                           iters)
         return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
                          bandwidth=pat.bandwidth, resolved=dict(resolved))
 
@@ -524,26 +496,3 @@ def _with(qp: QuadraticProgram, **changes) -> QuadraticProgram:
     import dataclasses
 
     return dataclasses.replace(qp, A_values=None, **changes)
-
-
-def _items(qp: QuadraticProgram, rows: np.ndarray, batch) -> QuadraticProgram:
-    """The sub-problem of the flat items ``rows`` (per-item arrays sliced, the rest
-    shared; offsets dropped: the caller reads the raw x)."""
-    import dataclasses
-
-    B = int(np.prod(batch)) if batch else 1
-
-    def cut(a):
-        if a is None:
-            return None
-        a = np.asarray(a)
-        if a.ndim <= 1:
-            return a
-        return np.broadcast_to(a, batch + a.shape[len(batch):]).reshape((B,) + a.shape[len(batch):])[rows]
-
-    return dataclasses.replace(qp, q=np.broadcast_to(qp.q, batch + qp.q.shape[-1:]).reshape(B, -1)[rows],
-                               l=np.broadcast_to(qp.l, batch + qp.l.shape[-1:]).reshape(B, -1)[rows],
-                               u=np.broadcast_to(qp.u, batch + qp.u.shape[-1:]).reshape(B, -1)[rows],
-                               A_values=cut(qp.A_values), P_values=cut(qp.P_values),
-                               initial=cut(qp.initial), valid=None, variable_shape=None,
-                               offset=None, constant=None)
