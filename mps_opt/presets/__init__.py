@@ -72,13 +72,16 @@ def _set_dotted(data: dict, key: str, value: Any, where: str) -> None:
 
 def _config_model(kind: str, name: Any, where: str) -> type[BaseModel]:
     if kind == "formulation":
-        from mps_opt.formulations import registry as reg
+        from mps_opt.formulations.registry import config_class
 
-        known = reg.all_formulations()
-    else:
-        from mps_opt.solvers import registry as reg
+        # imports only the named module; the error lists the known formulations
+        try:
+            return config_class(name)
+        except ConfigError as e:
+            raise ConfigError(f"{where}: key 'name': {e}") from None
+    from mps_opt.solvers import registry as reg
 
-        known = reg.all_backends()
+    known = reg.all_backends()
     if not isinstance(name, str) or name not in known:
         raise ConfigError(f"{where}: key 'name': unknown {kind} {name!r}; known: "
                           f"{', '.join(known)}")
