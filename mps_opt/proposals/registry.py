@@ -16,36 +16,29 @@ from mps_opt.errors import BackendUnavailable, ConfigError
 from mps_opt.proposals.base import ProposalModel
 
 
-def _constant_velocity(**options):
-    from mps_opt.proposals.constant_velocity import ConstantVelocityProposal
-
-    return ConstantVelocityProposal(**options)
-
-
-def _lane_graph(**options):
-    from mps_opt.proposals.lane_graph import LaneGraphProposal
-
-    return LaneGraphProposal(**options)
-
-
-def _idm(**options):
-    from mps_opt.proposals.idm import IDMProposal
-
-    return IDMProposal(**options)
-
-
-def _learned(**options):
-    from mps_opt.proposals.learned import LearnedProposal
-
-    return LearnedProposal.from_checkpoint(**options)
-
-
-BUILTIN: dict[str, Callable[..., ProposalModel]] = {
-    "constant_velocity": _constant_velocity,
-    "lane_graph": _lane_graph,
-    "idm": _idm,
-    "learned": _learned,
+# name -> (module, attribute path of the constructor): the built-in models, imported only
+# when used. learned is built from a checkpoint.
+BUILTIN: dict[str, tuple[str, str]] = {
+    "constant_velocity": ("mps_opt.proposals.constant_velocity", "ConstantVelocityProposal"),
+    "lane_graph": ("mps_opt.proposals.lane_graph", "LaneGraphProposal"),
+    "idm": ("mps_opt.proposals.idm", "IDMProposal"),
+    "learned": ("mps_opt.proposals.learned", "LearnedProposal.from_checkpoint"),
 }
+
+
+def _constructor(name: str) -> Callable[..., ProposalModel]:
+    """The constructor of ``name``: a plug-in class ``package.module:ClassName`` or a
+    built-in (imports its module); BackendUnavailable for an unknown built-in name."""
+    if ":" in name:
+        return load_plugin_class(name)
+    if name not in BUILTIN:
+        raise BackendUnavailable(f"unknown proposal model {name!r}; available: "
+                                 f"{', '.join(BUILTIN)} or 'package.module:ClassName'")
+    module, attr = BUILTIN[name]
+    obj = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 def available_proposals() -> tuple[str, ...]:
@@ -77,10 +70,10 @@ def load_plugin_class(path: str) -> type:
 def build_proposal(name: str, **options) -> ProposalModel:
     """A proposal model: a built-in name (see :func:`available_proposals`) or a plug-in
     ``package.module:ClassName``, constructed with ``options``."""
+    factory = _constructor(name)
     if ":" in name:
-        cls = load_plugin_class(name)
         try:
-            model = cls(**options)
+            model = factory(**options)
         except TypeError as e:
             raise ConfigError(f"proposal plug-in {name!r}: bad options {sorted(options)}: {e}") from e
         if not getattr(model, "name", None):
@@ -89,11 +82,8 @@ def build_proposal(name: str, **options) -> ProposalModel:
             except AttributeError:
                 pass
         return model
-    if name not in BUILTIN:
-        raise BackendUnavailable(f"unknown proposal model {name!r}; available: "
-                                 f"{', '.join(BUILTIN)} or 'package.module:ClassName'")
     try:
-        return BUILTIN[name](**options)
+        return factory(**options)
     except TypeError as e:
         raise ConfigError(f"proposal {name!r}: bad options {sorted(options)}: {e}") from e
 
@@ -110,20 +100,7 @@ def check_options(name: str, options: dict) -> None:
     from pydantic import TypeAdapter, ValidationError
 
     options = dict(options or {})
-    if ":" in name:
-        target = load_plugin_class(name)
-    elif name not in BUILTIN:
-        raise BackendUnavailable(f"unknown proposal model {name!r}; available: "
-                                 f"{', '.join(BUILTIN)} or 'package.module:ClassName'")
-    elif name == "learned":
-        from mps_opt.proposals.learned import LearnedProposal
-
-        target = LearnedProposal.from_checkpoint
-    else:
-        target = {"constant_velocity": "mps_opt.proposals.constant_velocity:ConstantVelocityProposal",
-                  "lane_graph": "mps_opt.proposals.lane_graph:LaneGraphProposal",
-                  "idm": "mps_opt.proposals.idm:IDMProposal"}[name]
-        target = load_plugin_class(target)
+    target = _constructor(name)
     if isinstance(target, type) and dataclasses.is_dataclass(target):
         known = {f.name for f in dataclasses.fields(target) if f.init}
         unknown = sorted(set(options) - known)
