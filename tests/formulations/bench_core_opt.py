@@ -37,6 +37,22 @@ def scene(K: int, J: int, F: int = 80, seed: int = 0):
     return sc, hist, props
 
 
+def smoothed_scene(K: int, J: int, F: int = 80):
+    """(history, proposals, batch, states [K, J, N, F, 4]): the real scene's lane_graph
+    candidates and their float64 closed-form smoothing (constrained_qp's unconstrained
+    optimum)."""
+    from mps_opt.formulations.constrained_qp import ConstrainedQPConfig
+
+    sc, hist, props = scene(K, J, F)
+    batch = prepare(hist, props, 0.1)
+    Kk, Jj, N, _ = batch.shape
+    smooth = get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
+        anchors=batch.anchors, goals=batch.goals,
+        current=np.broadcast_to(batch.current[:, None], (Kk, Jj, N, 4)),
+        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
+    return hist, props, batch, np.asarray(smooth)
+
+
 def smoothing():
     sc, hist, props = scene(1, 60)
     batch = prepare(hist, props, 0.1)
@@ -109,13 +125,8 @@ def constrained(K: int, settings: list[str]):
                                                      solve_constrained)
     from mps_opt.presets import load_preset
 
-    sc, hist, props = scene(K, 60)
-    batch = prepare(hist, props, 0.1)
+    hist, props, batch, smooth = smoothed_scene(K, 60)
     Kk, J, N, F = batch.shape
-    smooth = get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
-        anchors=batch.anchors, goals=batch.goals,
-        current=np.broadcast_to(batch.current[:, None], (Kk, J, N, 4)),
-        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
     print(f"constrained_qp on the real scene: N={N}, K={K}, J={J}, F={F} "
           f"({K * J * N} trajectories)")
     print(f"{'setting':28s} {'refine s':>9s} {'qp s':>8s} {'QPs':>6s} {'iters':>6s} "

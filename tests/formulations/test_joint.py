@@ -61,14 +61,18 @@ def _of(ref):
 W = FactorWeightsConfig(collision=20.0, obstacle=20.0)
 
 
+# scp and nlp at argmin selection with the heavier weights W
+JOINT = pytest.mark.parametrize("make", [
+    lambda: build_formulation(SCPConfig(temperature=0.0, weights=W)),
+    lambda: build_formulation(NLPConfig(temperature=0.0, weights=W)),
+], ids=["scp", "nlp"])
+
+
 def _two(weights=W):
     return build_formulation(TwoStepConfig(temperature=0.0, weights=weights))
 
 
-@pytest.mark.parametrize("make", [
-    lambda: build_formulation(SCPConfig(temperature=0.0, weights=W)),
-    lambda: build_formulation(NLPConfig(temperature=0.0, weights=W)),
-], ids=["scp", "nlp"])
+@JOINT
 def test_collision_course(make):
     sc, hist, props = _collision_scene()
     two = _two().refine(hist, props, np.random.default_rng(0))
@@ -92,10 +96,7 @@ def test_scp_removes_every_overlap_and_keeps_paper_weights_working():
     assert info["violation"] < 1e-3 < info["violation_start"]
 
 
-@pytest.mark.parametrize("make", [
-    lambda: build_formulation(SCPConfig(temperature=0.0, weights=W)),
-    lambda: build_formulation(NLPConfig(temperature=0.0, weights=W)),
-], ids=["scp", "nlp"])
+@JOINT
 def test_road_edge_crossing(make):
     sc, hist, props = _road_scene()
     two = _two().refine(hist, props, np.random.default_rng(0))

@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from mps_opt.factors.graph import prepare
 from mps_opt.formulations._constrained import constrained_smoothing_qp, violations
 from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_constrained
 from mps_opt.presets import load_preset
-from mps_opt.problems import ProblemClass, QuadraticProgram, SmoothingProblem, SolveStatus
+from mps_opt.problems import ProblemClass, QuadraticProgram, SolveStatus
 from mps_opt.solvers import registry
 
 from formulations.test_constrained_qp import _limits_problem, _reference
@@ -122,16 +121,10 @@ def test_unsupported_problems_go_to_the_fallback_whole():
 
 @pytest.fixture(scope="module")
 def real_case():
-    from formulations.bench_core_opt import scene
+    from formulations.bench_core_opt import smoothed_scene
 
-    sc, hist, props = scene(1, 3, F=40)
-    batch = prepare(hist, props, 0.1)
-    K, J, N, F = batch.shape
-    smooth = registry.get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
-        anchors=batch.anchors, goals=batch.goals,
-        current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
-        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
-    return hist, batch, np.asarray(smooth)
+    hist, _, batch, smooth = smoothed_scene(1, 3, F=40)
+    return hist, batch, smooth
 
 
 @pytest.mark.parametrize("families", [False, True])

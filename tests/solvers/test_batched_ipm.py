@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from mps_opt.factors.graph import prepare
 from mps_opt.formulations._constrained import (constrained_smoothing_qp, family_rows,
                                                select_rows, violations)
 from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_constrained
-from mps_opt.problems import QuadraticProgram, SmoothingProblem, SolveStatus
+from mps_opt.problems import QuadraticProgram, SolveStatus
 from mps_opt.solvers import registry
 from mps_opt.solvers.batched_ipm import _band_cholesky, _band_solve
 from mps_opt.build import build_formulation
@@ -74,21 +73,16 @@ def test_constrained_problem_agrees_with_clarabel_and_limits_hold():
 def test_real_scene_constrained_qps_agree_with_clarabel():
     # lane_graph proposals on the real scene: the trajectories whose unconstrained
     # optimum breaks a limit (mostly acceleration), solved both ways
-    from formulations.bench_core_opt import scene
+    from formulations.bench_core_opt import smoothed_scene
 
-    sc, hist, props = scene(1, 3, F=40)
-    batch = prepare(hist, props, 0.1)
+    hist, _, batch, smooth = smoothed_scene(1, 3, F=40)
     K, J, N, F = batch.shape
     cfg = ConstrainedQPConfig(screen_families=False)
-    smooth = registry.get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
-        anchors=batch.anchors, goals=batch.goals,
-        current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
-        weights=cfg.weights.smoothing(0.1))).solution
     out = {}
     for name in ("clarabel", "batched_ipm"):
         opts = {"retry_failed": False} if name == "batched_ipm" else {}
         out[name] = solve_constrained(cfg, registry.get_backend(name, **opts), batch, hist,
-                                      np.asarray(smooth))
+                                      smooth)
     (a, ca, fa, _, na), (b, cb, fb, _, nb) = out["clarabel"], out["batched_ipm"]
     assert na == nb and na > 5  # limits bind on the real scene
     assert fa == fb == 0 and cb == ca
@@ -97,20 +91,15 @@ def test_real_scene_constrained_qps_agree_with_clarabel():
 
 
 def test_family_screening_gives_the_same_states():
-    from formulations.bench_core_opt import scene
+    from formulations.bench_core_opt import smoothed_scene
 
-    sc, hist, props = scene(1, 3, F=40)
-    batch = prepare(hist, props, 0.1)
+    hist, _, batch, smooth = smoothed_scene(1, 3, F=40)
     K, J, N, F = batch.shape
-    smooth = registry.get_backend("closed_form", dtype="float64").solve(SmoothingProblem(
-        anchors=batch.anchors, goals=batch.goals,
-        current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
-        weights=ConstrainedQPConfig().weights.smoothing(0.1))).solution
     be = registry.get_backend("clarabel")
     full = solve_constrained(ConstrainedQPConfig(screen_families=False), be, batch, hist,
-                             np.asarray(smooth))
+                             smooth)
     fam = solve_constrained(ConstrainedQPConfig(screen_families=True), be, batch, hist,
-                            np.asarray(smooth))
+                            smooth)
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
     assert fam[4] == full[4] and fam[2] == full[2] == 0
     assert relative_deviation(fam[0], full[0], cur) < TOL
