@@ -193,6 +193,33 @@ class QPBackendBase:
         raise NotImplementedError
 
 
+def item_view(batch: tuple, B: int) -> Callable:
+    """``item(a, k)``: a per-item or shared array of a batch of shape ``batch`` (B items)
+    as a contiguous [B, k] array; None stays None."""
+    def item(a, k):
+        if a is None:
+            return None
+        return np.ascontiguousarray(np.broadcast_to(a, batch + a.shape[-1:]).reshape(B, k))
+
+    return item
+
+
+def start_items(qp: QuadraticProgram, batch: tuple, B: int, finite: np.ndarray, item):
+    """(x [B, n] the initial point or 0, statuses [B] SKIPPED / INVALID_INPUT, iters [B],
+    todo: the valid items with finite data ``finite`` [B])."""
+    n = qp.num_variables
+    valid = np.ones(B, bool) if qp.valid is None else \
+        np.broadcast_to(qp.valid, batch).reshape(-1).copy()
+    x = np.zeros((B, n))
+    if qp.initial is not None:
+        x[:] = item(np.asarray(qp.initial, float), n)
+    statuses = np.empty(B, dtype=object)
+    statuses[:] = [SolveStatus.SKIPPED] * B
+    for b in np.flatnonzero(valid & ~finite):
+        statuses[b] = SolveStatus.INVALID_INPUT
+    return x, statuses, np.zeros(B, int), np.flatnonzero(valid & finite)
+
+
 def qp_items(qp: QuadraticProgram, rows: np.ndarray, batch) -> QuadraticProgram:
     """The sub-problem of the flat items ``rows`` (per-item arrays sliced, the rest
     shared; offsets dropped: the caller reads the raw x)."""

@@ -64,7 +64,7 @@ import scipy.linalg
 import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import FallbackQPBackend, qp_result
+from mps_opt.solvers._qp import FallbackQPBackend, item_view, qp_result, start_items
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -488,8 +488,7 @@ class ActiveSetBackend(FallbackQPBackend):
         batch = qp.batch_shape
         B = int(np.prod(batch)) if batch else 1
         n, m = qp.num_variables, qp.num_constraints
-        item = lambda a, k: np.ascontiguousarray(  # noqa: E731
-            np.broadcast_to(a, batch + a.shape[-1:]).reshape(B, k)) if a is not None else None
+        item = item_view(batch, B)
         if qp.P_values is not None:
             return self._unsupported(qp, "per-item P values", cfg, t0)
         if n > cfg.max_variables:
@@ -506,21 +505,10 @@ class ActiveSetBackend(FallbackQPBackend):
         except (np.linalg.LinAlgError, ValueError):
             return self._unsupported(qp, "P is not positive definite", cfg, t0)
         C = 0.5 * (C + C.T)
-        valid = np.ones(B, bool) if qp.valid is None else \
-            np.broadcast_to(qp.valid, batch).reshape(-1).copy()
         finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
         if Av is not None:
             finite &= np.isfinite(Av).all(1)
-        x = np.zeros((B, n))
-        x0 = None if qp.initial is None else item(np.asarray(qp.initial, float), n)
-        if x0 is not None:
-            x[:] = x0
-        statuses = np.empty(B, dtype=object)
-        statuses[:] = [SolveStatus.SKIPPED] * B
-        for b in np.flatnonzero(valid & ~finite):
-            statuses[b] = SolveStatus.INVALID_INPUT
-        iters = np.zeros(B, int)
-        todo = np.flatnonzero(valid & finite)
+        x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
         if len(todo):
             rows = _Rows(qp, None if Av is None else Av[todo], l[todo], u[todo])
             if rows.mg > cfg.max_rows:

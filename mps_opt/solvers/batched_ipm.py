@@ -53,7 +53,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import FallbackQPBackend, qp_result
+from mps_opt.solvers._qp import FallbackQPBackend, item_view, qp_result, start_items
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -420,8 +420,7 @@ class BatchedIpmBackend(FallbackQPBackend):
         batch = qp.batch_shape
         B = int(np.prod(batch)) if batch else 1
         n, m = qp.num_variables, qp.num_constraints
-        item = lambda a, k: np.ascontiguousarray(  # noqa: E731
-            np.broadcast_to(a, batch + a.shape[-1:]).reshape(B, k)) if a is not None else None
+        item = item_view(batch, B)
         q = item(qp.q, n)
         l = item(qp.l, m)
         u = item(qp.u, m)
@@ -441,22 +440,12 @@ class BatchedIpmBackend(FallbackQPBackend):
         if pat.bandwidth > cfg.max_bandwidth or (0 < B < cfg.min_batch and cfg.fallback):
             return self._whole_to_fallback(
                 qp, f"bandwidth {pat.bandwidth} > max_bandwidth {cfg.max_bandwidth}", cfg, t0)
-        valid = np.ones(B, bool) if qp.valid is None else \
-            np.broadcast_to(qp.valid, batch).reshape(-1).copy()
         finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
         if Av is not None:
             finite &= np.isfinite(Av).all(1)
         if Pv is not None:
             finite &= np.isfinite(Pv).all(1)
-        x = np.zeros((B, n))
-        if qp.initial is not None:
-            x[:] = item(qp.initial, n)
-        statuses = np.empty(B, dtype=object)
-        statuses[:] = [SolveStatus.SKIPPED] * B
-        for b in np.flatnonzero(valid & ~finite):
-            statuses[b] = SolveStatus.INVALID_INPUT
-        iters = np.zeros(B, int)
-        todo = np.flatnonzero(valid & finite)
+        x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
         chunks = [todo[i:i + cfg.chunk] for i in range(0, len(todo), max(1, cfg.chunk))]
 
         resolve_max = cfg.on_max_iterations == "fallback"
