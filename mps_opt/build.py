@@ -1,24 +1,22 @@
 """The config layer's one place of construction: validated configs in, built objects out.
 
-Every lookup happens here, once, before any scenario runs: formulation and solver presets
-(:mod:`mps_opt.presets`), the formulation and backend registries, the proposal model and
-its typed options. A formulation receives constructed backends (its ``solvers`` slots,
+Every lookup of a formulation happens here, once, before any scenario runs: the
+formulation and solver presets (:mod:`mps_opt.presets`) and the formulation and backend
+registries. (Proposal models are built by :func:`mps_opt.proposals.registry.build_proposal`;
+their options are checked up front by ``resolve_run_config``.) A formulation receives constructed backends (its ``solvers`` slots,
 see :class:`mps_opt.formulations.base.SolverSlot`) and plain settings; it never reads
 YAML or looks up a registry itself.
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 from pydantic import BaseModel
 
-from mps_opt.errors import ConfigError
 from mps_opt.formulations.registry import formulation_class
 from mps_opt.presets import load_preset
 from mps_opt.solvers.registry import backend_class, check_supports
 
-__all__ = ["build_formulation", "build_proposal_model", "load_formulation", "solver_configs"]
+__all__ = ["build_formulation", "load_formulation", "solver_configs"]
 
 
 def _coerce(model: type[BaseModel], config: BaseModel) -> BaseModel:
@@ -65,14 +63,3 @@ def load_formulation(name_or_path: str, solver: str | None = None,
     fconf = load_preset("formulation", name_or_path, overrides)
     sconf = load_preset("solver", solver or fconf.solver, solver_overrides)
     return build_formulation(fconf, sconf)
-
-
-def build_proposal_model(name: str, options: dict[str, Any] | None = None):
-    """The proposal model ``name`` (built-in or ``package.module:Class``) with its options
-    (ConfigError naming the bad option)."""
-    from mps_opt.proposals.registry import build_proposal
-
-    try:
-        return build_proposal(name, **(options or {}))
-    except TypeError as e:
-        raise ConfigError(f"proposal {name!r}: bad options {options}: {e}") from None

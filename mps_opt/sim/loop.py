@@ -126,14 +126,15 @@ class Simulator:
     """Runs the closed loop for one scenario with a built proposal model and formulation."""
 
     def __init__(self, config: RunConfig, proposal_model=None, formulation=None):
-        from mps_opt.build import build_formulation, build_proposal_model
+        from mps_opt.build import build_formulation
+        from mps_opt.proposals.registry import build_proposal
 
         self.config = config
-        self.min_speed = config.formulation_config().field.min_speed
-        self.proposal = proposal_model or build_proposal_model(config.proposal.name,
-                                                               config.proposal.options)
-        self.formulation = formulation or build_formulation(config.formulation_config(),
-                                                            config.solver_config())
+        fconf = config.formulation_config()
+        self.min_speed = fconf.field.min_speed
+        self.proposal = proposal_model or build_proposal(config.proposal.name,
+                                                         **config.proposal.options)
+        self.formulation = formulation or build_formulation(fconf, config.solver_config())
 
     def _plan(self, history: SceneHistory, rng_prop, rng_sel, r: int, stats: RunStats) -> np.ndarray:
         """One MPS call for all rollouts of the group: [K, N, r, 4] executed states."""
