@@ -141,8 +141,8 @@ class FormulationConfig(_Strict):
         # config.yaml files written before the step was fixed hold ``dt: 0.1``
         if isinstance(data, dict) and "dt" in data:
             if data["dt"] != STEP_SECONDS:
-                raise ValueError(f"dt is not a setting: the step is {STEP_SECONDS} s, the "
-                                 f"10 Hz of the data (got {data['dt']!r})")
+                raise ValueError(f"key 'dt': dt is not a setting: the step is {STEP_SECONDS} "
+                                 f"s, the 10 Hz of the data (got {data['dt']!r})")
             data = {k: v for k, v in data.items() if k != "dt"}
         return data
 

@@ -104,7 +104,10 @@ def validate_config(kind: Kind, data: dict, where: str = "<config>") -> BaseMode
         err = e.errors()[0]
         key = ".".join(str(x) for x in err["loc"])
         more = f" (and {e.error_count() - 1} more)" if e.error_count() > 1 else ""
-        raise ConfigError(f"{where}: key {key!r}: {err['msg']}{more}") from None
+        msg = err["msg"].removeprefix("Value error, ")
+        # a model-level check has no location: its message names the key itself
+        at = f"key {key!r}: " if key else ""
+        raise ConfigError(f"{where}: {at}{msg}{more}") from None
 
 
 def read_yaml_file(path: str | Path, what: str) -> Any:
