@@ -21,6 +21,7 @@ import numpy as np
 STRIDE = np.int64(1) << np.int64(31)  # > any cell coordinate of a map within +-1e7 m
 DENSE_FACTOR = 32  # dense row map when the box has at most this many cells per occupied one
 _DENSE_MIN = 1 << 16  # ... or at most this many cells in all (a small map)
+_DILATE_MAX = 1 << 26  # cells of the largest box searched as a boolean grid (64 MB)
 # m; a map segment longer than this (no real map has one: the longest road-edge segment
 # of the bundled data is 53 m) is not resampled, only its end vertices index it, so that
 # one corrupt vertex thousands of km away costs two points, not millions
@@ -62,6 +63,20 @@ class OccupiedCells:
         base = np.unique(g[:, 0] * STRIDE + g[:, 1])
         bx, by = base // STRIDE, base % STRIDE
         d = int(np.ceil(reach / cell)) + 1
+        Gx, Gy = int(shape[0]), int(shape[1])
+        if Gx * Gy <= min(_DILATE_MAX, max(_DENSE_MIN, DENSE_FACTOR * len(base) * (2 * d + 1) ** 2)):
+            # a box of moderate size: the same cells as a square dilation of the point
+            # cells on a boolean grid (two separable running maxima, O(box))
+            from scipy.ndimage import maximum_filter1d
+
+            # padded by d: a point cell just outside the box still reaches into it
+            ok = (bx >= -d) & (bx < Gx + d) & (by >= -d) & (by < Gy + d)
+            grid = np.zeros((Gx + 2 * d, Gy + 2 * d), np.uint8)
+            grid[bx[ok] + d, by[ok] + d] = 1
+            grid = maximum_filter1d(maximum_filter1d(grid, 2 * d + 1, axis=0, mode="constant"),
+                                    2 * d + 1, axis=1, mode="constant")
+            ix, iy = np.nonzero(grid[d:d + Gx, d:d + Gy])  # row-major: sorted keys
+            return cls.from_keys(origin, cell, shape, ix.astype(np.int64) * STRIDE + iy)
         keys = np.zeros(0, np.int64)
         # one pass per x offset keeps the intermediate at (2d + 1) keys per point cell
         for dx in range(-d, d + 1):

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mps_opt.factors import FieldParams, RoadEdgeIndex, gaussian_field, obstacle_energy
 from mps_opt.map.road_edges import road_edge_grid
@@ -137,3 +139,22 @@ def test_corrupt_map_geometry_is_one_line_naming_file_feature_and_field(tmp_path
     assert len(lines) == 1, out.stderr
     assert str(path) in lines[0] and f"road_edge feature {feature.id}" in lines[0]
     assert problem in lines[0]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 60), st.integers(1, 60), st.integers(1, 25), st.floats(0.1, 8.0),
+       st.integers(0, 2 ** 31 - 1))
+def test_near_cells_by_dilation_equal_the_per_offset_search(gx, gy, q, reach, seed):
+    """A moderate box searches its near cells as a dilated boolean grid; points outside
+    the box (within reach of it or not) count as in the per-offset key search."""
+    import mps_opt.spatial as spatial
+
+    pts = np.random.default_rng(seed).uniform(-15, 75, (q, 2))
+    fast = OccupiedCells.near(pts, np.zeros(2), 1.0, (gx, gy), reach)
+    old = spatial._DILATE_MAX
+    try:
+        spatial._DILATE_MAX = 0
+        slow = OccupiedCells.near(pts, np.zeros(2), 1.0, (gx, gy), reach)
+    finally:
+        spatial._DILATE_MAX = old
+    np.testing.assert_array_equal(fast.keys, slow.keys)
