@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mps_opt.factors.fields import FieldParams
-from mps_opt.factors.scoring import collision_energy, obstacle_energy
+from mps_opt.factors.scoring import field_energies
 from mps_opt.factors.smooth import smoothing_energies
 from mps_opt.kinematics import constant_velocity, finite_difference_states, heading_from_velocity
 from mps_opt.map.road_edges import RoadEdgeIndex, point_index
@@ -206,79 +206,68 @@ class Scorer:
         """(factor -> [K, J] weighted totals, factor -> [K, J, N] per agent).
 
         states: [K, J, N, F, 4] in the batch's frame. smooth / score: compute the smooth
-        factors / f_O and f_C (a skipped factor reports zeros). f_O and f_C run in
-        ``threads`` threads beside the smooth factors (numpy releases the GIL).
+        factors / f_O and f_C (a skipped factor reports zeros). Compiled kernels,
+        parallel over ``threads`` threads (:func:`~mps_opt.factors.scoring.field_energies`
+        and :func:`~mps_opt.factors.smooth.smoothing_energies`); :meth:`energies_reference`
+        is the same computation in numpy.
         """
         import time
-        from concurrent.futures import ThreadPoolExecutor
+
+        from mps_opt.factors._kernels import kernel_threads
 
         K, J, N, F = batch.shape
         per_agent: dict[str, np.ndarray] = {}
         w = self.weights
         t0 = time.perf_counter()
-        futures = {}
-        pool = ThreadPoolExecutor(max(1, self.threads)) if self.threads > 1 else None
+        secs = {}
+        with kernel_threads(self.threads):
+            if score and N:
+                index = self.road_index(batch, scenario)
+                t1 = time.perf_counter()
+                ob, col = field_energies(states, batch.heading0, batch.length, batch.width,
+                                         index, self.fields, batch.present)
+                per_agent["obstacle"], per_agent["collision"] = w.obstacle * ob, w.collision * col
+                secs["road_index"], secs["fields"] = t1 - t0, time.perf_counter() - t1
+            t2 = time.perf_counter()
+            if smooth:
+                per_agent.update(self._smooth(states, batch, slice(0, K)))
+            secs["smooth_energy"] = time.perf_counter() - t2
+        secs["total"] = time.perf_counter() - t0
+        self.seconds = secs
+        return self._totals(per_agent, (K, J, N))
+
+    def energies_reference(self, states: np.ndarray, batch: CandidateBatch, scenario,
+                           smooth: bool = True, score: bool = True) -> tuple[dict, dict]:
+        """:meth:`energies` in numpy (headings, f_O and f_C by the reference forms of
+        :mod:`mps_opt.factors.scoring`, the smooth factors by
+        :func:`~mps_opt.factors.smooth.smoothing_energies_reference`): the tests' oracle."""
+        from mps_opt.factors.scoring import (collision_energy_reference,
+                                             obstacle_energy_reference)
+        from mps_opt.factors.smooth import smoothing_energies_reference
+
+        K, J, N, F = batch.shape
+        per_agent: dict[str, np.ndarray] = {}
+        w = self.weights
         if score and N:
-            # headings and their cos / sin per rollout chunk (cache-sized temporaries)
-            h = np.empty((K, J, N, F), np.float32)
-            step = max(1, (1 << 20) // max(1, J * N * F))
-            for k0 in range(0, K, step):
-                h[k0:k0 + step] = self.headings(states[k0:k0 + step], _rows(batch, k0, step))
+            h = self.headings(states, batch)
             cs = (np.cos(h), np.sin(h))
             xy = states[..., :2]
             index = self.road_index(batch, scenario)
-            t1 = time.perf_counter()
-            jobs = {
-                "obstacle": lambda: w.obstacle * obstacle_energy(
-                    xy, h, batch.length, batch.width, index, self.fields, batch.present, cs),
-                "collision": lambda: w.collision * collision_energy(
-                    xy, h, batch.length, batch.width, self.fields, batch.present, cs),
-            }
-            for name, job in jobs.items():
-                futures[name] = pool.submit(_timed, job) if pool else _done(_timed(job))
-        else:
-            t1 = time.perf_counter()
+            per_agent["obstacle"] = w.obstacle * obstacle_energy_reference(
+                xy, h, batch.length, batch.width, index, self.fields, batch.present, cs)
+            per_agent["collision"] = w.collision * collision_energy_reference(
+                xy, h, batch.length, batch.width, self.fields, batch.present, cs)
         if smooth:
-            step = max(1, (1 << 19) // max(1, J * N * F))
-            parts = [self._smooth(states, batch, slice(k0, k0 + step))
-                     for k0 in range(0, K, step)]
-            for k in parts[0] if parts else ():
-                per_agent[k] = np.concatenate([p[k] for p in parts])
-        t2 = time.perf_counter()
-        secs = {"headings": t1 - t0, "smooth_energy": t2 - t1}
-        for name, fut in futures.items():
-            per_agent[name], secs[name] = fut.result()
-        if pool:
-            pool.shutdown()
-        secs["total"] = time.perf_counter() - t0
-        self.seconds = secs
-        zeros = np.zeros((K, J, N))
+            cur = np.broadcast_to(batch.current[:, None].astype(np.float32), (K, J, N, 4))
+            e = smoothing_energies_reference(states, batch.anchors, batch.goals, cur,
+                                             self.weights.smoothing)
+            per_agent.update({k: np.where(batch.present[:, None, :], v, 0.0)
+                              for k, v in e.items()})
+        return self._totals(per_agent, (K, J, N))
+
+    @staticmethod
+    def _totals(per_agent: dict, shape: tuple) -> tuple[dict, dict]:
+        zeros = np.zeros(shape)
         per_agent = {k: per_agent.get(k, zeros) for k in FACTOR_TYPES}
         totals = {k: v.sum(-1).astype(np.float64) for k, v in per_agent.items()}
         return totals, per_agent
-
-
-def _timed(job):
-    import time
-
-    t0 = time.perf_counter()
-    out = job()
-    return out, time.perf_counter() - t0
-
-
-class _done:
-    """A finished future (the single-threaded path)."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def result(self):
-        return self.value
-
-
-def _rows(batch: CandidateBatch, k0: int, n: int):
-    """The rollouts k0..k0+n of a batch (only what ``Scorer.headings`` reads)."""
-    import dataclasses
-
-    return dataclasses.replace(batch, heading0=batch.heading0[k0:k0 + n],
-                               anchors=batch.anchors[k0:k0 + n])

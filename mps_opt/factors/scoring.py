@@ -16,6 +16,10 @@ added to ``|c|^2 + b^2 |e2|^2 + 2 b c.e2``, so three candidates in b remain.
 
 The scorer's f_C runs in a compiled kernel (numba, parallel over rollouts); the plain
 numpy form of the same computation is kept as ``collision_energy_reference``.
+:func:`field_energies` is the joint scorer's path: headings, f_O and f_C from the states
+in two compiled passes (no per-step temporaries); it equals the headings of
+:func:`~mps_opt.kinematics.heading_from_velocity` followed by :func:`obstacle_energy` and
+:func:`collision_energy` to float32 rounding.
 
 Pruning is exact: a pair whose centers are farther apart than ``reach_i + half-diagonal_m``
 has every box point of m beyond agent i's cutoff, so it is skipped before any field is
@@ -69,6 +73,67 @@ def obstacle_energy(xy: np.ndarray, heading: np.ndarray, length, width,
     if present is not None:
         e = e * present[:, None, :]
     return e
+
+
+def field_energies(states: np.ndarray, heading0: np.ndarray, length, width,
+                   index: RoadEdgeIndex | None, params: FieldParams,
+                   present: np.ndarray | None = None, collision: bool = True
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(f_O [K, J, N], f_C [K, J, N]) unweighted, from the states themselves.
+
+    states [K, J, N, F, 4] (m, m/s; the frame of ``index``), heading0 [K, N] (rad, the
+    heading before the first step), length, width [N] (m), present [K, N] (None: all).
+    Headings are the velocity direction, held below ``params.min_speed``. index None or
+    without points: f_O is 0; collision False: f_C is 0. One compiled pass gives the
+    headings, f_O and the [K, N, F, J] layout of f_C; a second gives f_C.
+    """
+    from mps_opt.factors._kernels import collision_pass, state_pass
+
+    st = np.ascontiguousarray(states)
+    if st.dtype.kind != "f":
+        st = st.astype(np.float64)
+    K, J, N, F = st.shape[:4]
+    ob = np.zeros((K, J, N), np.float64)
+    col = np.zeros((K, J, N), np.float64)
+    if K * J * N * F == 0:
+        return ob, col
+    length = np.asarray(length, dtype=np.float64)
+    width = np.asarray(width, dtype=np.float64)
+    sl, sw = params.sigmas(length, width)
+    h0 = np.ascontiguousarray(np.broadcast_to(heading0, (K, N)), dtype=np.float64)
+    ms2 = st.dtype.type(params.min_speed * params.min_speed)
+    lay = [np.empty((K, N, F, J), np.float32) for _ in range(4)]
+    use_ob = index is not None and len(index.points) > 0 and len(index.table_xy) > 0
+    if use_ob:
+        table_xy, dense = index.table_xy, index.occupied.dense
+        lower = (index.table_d0 - np.float32(index.cell * 0.70711)).astype(np.float32)
+        agent = np.stack([1.0 / sl, 1.0 / sw, params.reach(length, width)], 1
+                         ).astype(np.float32)
+        g0 = index.grid_origin.astype(np.float32)
+        grid = np.array([g0[0], g0[1], np.float32(1.0 / index.cell), *index.occupied.shape],
+                        np.float64)
+        if dense is None:  # a sparse map: the cells by binary search, in numpy
+            cells = np.ascontiguousarray(index.cells(st[..., :2].reshape(-1, 2)), np.int64)
+            dense = np.full(1, -1, np.int32)
+        else:
+            cells = np.zeros(0, np.int64)
+    else:
+        table_xy = np.zeros((0, 1, 2), np.float32)
+        lower = np.zeros(0, np.float32)
+        agent = np.zeros((N, 3), np.float32)
+        grid = np.zeros(5, np.float64)
+        cells, dense = np.zeros(0, np.int64), np.full(1, -1, np.int32)
+    c2 = np.float32(params.cutoff ** 2)
+    state_pass(st, h0, ms2, cells, dense, grid, table_xy, lower, agent, c2, ob, *lay)
+    pres = np.ones((K, N), bool) if present is None else np.asarray(present, bool)
+    if use_ob:
+        ob *= pres[:, None, :]
+    if collision and N >= 2:
+        agent4 = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1
+                          ).astype(np.float32)
+        thr2 = (pair_thresholds(length, width, params) ** 2).astype(np.float32)
+        collision_pass(*lay, agent4, thr2, np.ascontiguousarray(pres), c2, col)
+    return ob, col
 
 
 def obstacle_energy_reference(xy: np.ndarray, heading: np.ndarray, length, width,

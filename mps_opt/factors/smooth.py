@@ -16,8 +16,8 @@ which row belongs to which factor); :func:`row_weights` gives each row its weigh
 Everything else is derived from it: :func:`axis_system` (square-root weights folded in,
 the Gauss-Newton Jacobian), :func:`axis_map` (the closed-form optimum), the QP lowering
 (:mod:`mps_opt.lowering`, and through it the CasADi NLP) and :func:`smoothing_residuals`.
-:func:`smoothing_energies` (the scorer's hot path) and the Gauss-Newton residual keep
-their own fused numpy forms; one test checks them against the operator.
+:func:`smoothing_energies` (the scorer's hot path, a compiled kernel) and the
+Gauss-Newton residual keep their own fused forms; tests check them against the operator.
 """
 
 from __future__ import annotations
@@ -134,13 +134,41 @@ def smoothing_energies(states, anchors, goals, current, weights: SmoothingWeight
                        cat=np.concatenate) -> dict:
     """weight * |r|^2 summed per trajectory: dict factor -> [...].
 
-    numpy input takes a fused form (no shifted copy of the states: this is the scorer's
-    hot path); tests check it against :func:`smoothing_residuals`."""
+    numpy input takes a compiled kernel (one pass over the states, float64 sums: this is
+    the scorer's hot path); tests check it against :func:`smoothing_residuals` and
+    :func:`smoothing_energies_reference`. Returns float64 arrays for numpy input."""
     if cat is not np.concatenate:  # torch and friends: the plain definition
         r = smoothing_residuals(states, anchors, goals, current, weights, cat)
         return {k: getattr(weights, k) * ((v * v).sum(-1) if k == "goal"
                                           else (v * v).sum((-1, -2))) for k, v in r.items()}
-    # numpy: the same sums without materializing the shifted "previous state" array
+    s = np.asarray(states)
+    dtype = np.result_type(s, np.asarray(anchors), np.asarray(goals), np.asarray(current))
+    if dtype.kind != "f":
+        dtype = np.dtype(np.float64)
+    lead = np.broadcast_shapes(s.shape[:-2], np.shape(anchors)[:-2], np.shape(goals)[:-1],
+                               np.shape(current)[:-1])
+    F = s.shape[-2]
+    R = int(np.prod(lead, dtype=np.int64))
+    if R == 0 or F == 0:
+        return smoothing_energies_reference(states, anchors, goals, current, weights)
+    from mps_opt.factors._kernels import smoothing
+
+    def rows(a, tail):  # [R, *tail] contiguous in the common dtype (a copy only if needed)
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=dtype),
+                                                    lead + tail)).reshape((R,) + tail)
+
+    out = np.empty((4, R), np.float64)
+    w = np.array([weights.motion, weights.goal, weights.linear_motion,
+                  weights.velocity_change], np.float64)
+    smoothing(rows(s, (F, 4)), rows(anchors, (F, 2)), rows(goals, (2,)), rows(current, (4,)),
+              w, dtype.type(weights.dt), out)
+    return {k: out[i].reshape(lead) for i, k in enumerate(SMOOTH_FACTORS)}
+
+
+def smoothing_energies_reference(states, anchors, goals, current,
+                                 weights: SmoothingWeights) -> dict:
+    """:func:`smoothing_energies` in plain numpy (the scorer's form before the compiled
+    kernel, kept as the tests' reference); float32 input sums in float32."""
     s = np.asarray(states)
     dt = s.dtype.type(weights.dt) if s.dtype.kind == "f" else weights.dt
     sq = lambda x: np.einsum("...ij,...ij->...", x, x)  # noqa: E731  sum of squares
