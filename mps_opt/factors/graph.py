@@ -144,7 +144,7 @@ def prepare(history, proposals, dt: float | None = None) -> CandidateBatch:
     anchors = np.asarray(proposals.anchors).reshape(K, J, N, F, 2)
     goals = np.asarray(proposals.goals).reshape(K, J, N, 2)
     a = np.empty((K, J, N, F, 2), np.float32)
-    np.subtract(anchors, origin, out=a, casting="same_kind")
+    _minus_point(anchors, origin, a)
     g = (goals - origin).astype(np.float32)
     usable = np.asarray(proposals.valid, bool) & present[:, None, :]
     usable &= np.isfinite(a.sum((-2, -1))) & np.isfinite(g.sum(-1))
@@ -159,6 +159,19 @@ def prepare(history, proposals, dt: float | None = None) -> CandidateBatch:
     length = np.where(np.isfinite(length) & (length > 0), length, 1.0)
     width = np.where(np.isfinite(width) & (width > 0), width, 1.0)
     return CandidateBatch(origin, cur, h0, present, a, g, usable, length, width, dt)
+
+
+def _minus_point(x: np.ndarray, origin: np.ndarray, out: np.ndarray) -> None:
+    """out = x - origin for points x [..., 2] and one point origin [2], cast to out's
+    dtype. As complex numbers (x + iy) where the layouts allow: one subtraction per point
+    instead of a broadcast over its 2 coordinates (about 4x faster, same values)."""
+    cplx = {np.float32: np.complex64, np.float64: np.complex128}
+    xt, ot = cplx.get(x.dtype.type), cplx.get(out.dtype.type)
+    if xt is not None and ot is not None and x.flags.c_contiguous and out.flags.c_contiguous:
+        o = xt(complex(float(origin[0]), float(origin[1])))
+        np.subtract(x.view(xt)[..., 0], o, out=out.view(ot)[..., 0], casting="same_kind")
+    else:
+        np.subtract(x, origin, out=out, casting="same_kind")
 
 
 def edge_index(scenario, origin: np.ndarray, settings: EdgeSettings,

@@ -149,6 +149,6 @@ class FormulationConfig(_Strict):
     name: str
     solver: str = "closed_form"
     temperature: float = Field(1.0, ge=0)  # softmin temperature; 0 -> argmin
-    threads: int = Field(2, ge=1)  # threads of the scoring stage (f_O beside f_C)
+    threads: int = Field(2, ge=1)  # threads of the compiled scoring kernels
     weights: FactorWeightsConfig = FactorWeightsConfig()
     field: FieldConfig = FieldConfig()
