@@ -167,7 +167,8 @@ def _minus_point(x: np.ndarray, origin: np.ndarray, out: np.ndarray) -> None:
     instead of a broadcast over its 2 coordinates (about 4x faster, same values)."""
     cplx = {np.float32: np.complex64, np.float64: np.complex128}
     xt, ot = cplx.get(x.dtype.type), cplx.get(out.dtype.type)
-    if xt is not None and ot is not None and x.flags.c_contiguous and out.flags.c_contiguous:
+    if xt is not None and ot is not None and x.strides[-1] == x.itemsize \
+            and out.strides[-1] == out.itemsize:
         o = xt(complex(float(origin[0]), float(origin[1])))
         np.subtract(x.view(xt)[..., 0], o, out=out.view(ot)[..., 0], casting="same_kind")
     else:
