@@ -15,7 +15,7 @@ fi
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
 # torch is pinned to the CPU build 2.13.0 (a plain `torch` would pull a CUDA build of GBs).
 "${PIP[@]}" install -e '.[all]' 2>&1 | grep -v "^WARNING: Location" || true
-.venv/bin/python -c "import mps_opt, numpy, cvxpy, osqp, clarabel, casadi, torch, ray; assert int(numpy.__version__.split('.')[0]) >= 2, numpy.__version__" \
+.venv/bin/python -c "import mps_opt, numpy, cvxpy, osqp, clarabel, piqp, casadi, torch, ray; assert int(numpy.__version__.split('.')[0]) >= 2, numpy.__version__" \
   || { echo "setup.sh: installing the dependencies failed" >&2; exit 1; }
 # The official WOSAC package pins ancient versions of everything: install without deps.
 # Its protos (protobuf only, no TensorFlow or numpy) go into .venv for the core readers

@@ -71,6 +71,7 @@ BACKENDS: tuple[BackendSpec, ...] = (
     BackendSpec("osqp", "mps_opt.solvers.osqp_", "OsqpBackend", requires=("osqp", "scipy")),
     BackendSpec("clarabel", "mps_opt.solvers.clarabel_", "ClarabelBackend",
                 requires=("clarabel", "scipy")),
+    BackendSpec("piqp", "mps_opt.solvers.piqp_", "PiqpBackend", requires=("piqp", "scipy")),
     BackendSpec("ipopt", "mps_opt.solvers.ipopt_", "IpoptBackend", requires=("casadi",)),
     # perf: batched interior point in numpy for many small banded QPs (constrained_qp)
     BackendSpec("batched_ipm", "mps_opt.solvers.batched_ipm", "BatchedIpmBackend",
