@@ -1,8 +1,9 @@
 """Benchmark of QP solvers on the real QPs of one constrained_qp call (a script, not a test).
 
-    PYTHONPATH=$PWD .venv/bin/python tests/solvers/bench_qp_backends.py [K] [J] [solver ...]
+    PYTHONPATH=$PWD .venv/bin/python tests/solvers/bench_qp_backends.py [K] [J] [--proposal NAME] [solver ...]
 
-One ``ConstrainedQP.refine`` on the bundled scene (lane_graph proposals, N=50, F=80,
+One ``ConstrainedQP.refine`` on the bundled scene (lane_graph proposals unless
+``--proposal`` names another model, e.g. idm, the run default; N=50, F=80,
 K rollouts, J candidates; defaults K=1, J=60) with a recording backend captures every
 QP batch that constrained_qp hands to its backend (with family screening: the
 relaxed acceleration-only pass and the pass with every row). Each solver then solves the
@@ -10,11 +11,14 @@ same batches; the table gives its total seconds, the largest |x - x_clarabel| (m
 positions local to the current state), the largest objective gap
 ``(f(x) - f(x_clarabel)) / (1 + |f(x_clarabel)|)`` and the largest row violation.
 
-Solvers: the registered backends clarabel, batched_ipm, active_set, and, where
-importable, the PyPI solvers proxsuite (dense ProxQP, ``solve_in_parallel`` over a
-``BatchQP``), piqp (sparse) and daqp (dense dual active set), each called per item with
-the shared P and the item's A values. Put them on PYTHONPATH for the measurement only,
-e.g. ``pip install --target /tmp/qpbench proxsuite piqp daqp``.
+Solvers: the registered backends clarabel, batched_ipm, active_set (its preset: the
+items it does not verify go to clarabel), active_set_piqp (the same with ``fallback:
+piqp``) and piqp, and, where importable, the PyPI solvers proxsuite (dense ProxQP,
+``solve_in_parallel`` over a ``BatchQP``), piqp_loop (PIQP set up anew per item, as a
+reference for the backend's updates) and daqp (dense dual active set), each called per
+item with the shared P and the item's A values. Put those on PYTHONPATH for the
+measurement only, e.g. ``pip install --target /tmp/qpbench proxsuite daqp``. The table
+gives wall seconds and process CPU seconds (numpy's BLAS and clarabel use threads).
 """
 
 from __future__ import annotations
@@ -31,15 +35,18 @@ from mps_opt.solvers.registry import get_backend
 THREADS = 2  # the PyPI solvers' parallel batch (clarabel's preset uses 2 as well)
 
 
-def capture(K: int, J: int) -> list[QuadraticProgram]:
+def capture(K: int, J: int, proposal: str = "lane_graph") -> list[QuadraticProgram]:
     """The QP batches of one constrained_qp refine on the bundled scene."""
     from mps_opt.formulations.constrained_qp import ConstrainedQP, ConstrainedQPConfig
-    from mps_opt.presets import load_preset
+    from mps_opt.proposals.registry import build_proposal
 
     from formulations.bench_core_opt import scene
 
     _, hist, props = scene(K, J)
-    form = ConstrainedQP(ConstrainedQPConfig(), load_preset("solver", "clarabel"))
+    if proposal != "lane_graph":
+        props = build_proposal(proposal).propose(hist, 80, J, np.random.default_rng(0))
+    form = ConstrainedQP(ConstrainedQPConfig(), get_backend("clarabel"),
+                         get_backend("closed_form", dtype="float64"))
     seen: list[QuadraticProgram] = []
     inner = form.backend
 
@@ -95,7 +102,7 @@ def proxsuite_batch(qp):
     return np.array([batch.get(i).results.x for i in range(batch.size())])
 
 
-def piqp_sparse(qp):
+def piqp_loop(qp):
     import piqp
 
     P = sp.triu(qp.P, format="csc")
@@ -125,7 +132,9 @@ def daqp_dense(qp):
 SOLVERS = {"clarabel": backend("clarabel"),
            "batched_ipm": backend("batched_ipm"),  # its preset: unfinished items re-solved
            "active_set": backend("active_set"),
-           "proxsuite": proxsuite_batch, "piqp": piqp_sparse, "daqp": daqp_dense}
+           "active_set_piqp": backend("active_set", fallback="piqp"),
+           "piqp": backend("piqp"),
+           "proxsuite": proxsuite_batch, "piqp_loop": piqp_loop, "daqp": daqp_dense}
 
 
 def objective(qp, X):
@@ -141,31 +150,38 @@ def violation(qp, X):
     return out
 
 
-def main(K: int, J: int, names: list[str]) -> None:
-    qps = capture(K, J)
+def main(K: int, J: int, names: list[str], proposal: str = "lane_graph") -> None:
+    qps = capture(K, J, proposal)
     sizes = ", ".join(f"{qp.batch_shape[0]} x (n={qp.num_variables}, m={qp.num_constraints})"
                       for qp in qps)
-    print(f"constrained_qp on the bundled scene, K={K} J={J}: QP batches {sizes}")
+    print(f"constrained_qp on the bundled scene, {proposal} proposals, K={K} J={J}: "
+          f"QP batches {sizes}")
     ref = [SOLVERS["clarabel"](qp) for qp in qps]
     f_ref = [objective(qp, x) for qp, x in zip(qps, ref)]
-    print(f"{'solver':14s} {'seconds':>9s} {'max |x - x_clarabel|':>21s} {'objective gap':>14s} "
-          f"{'max violation':>14s}")
+    print(f"{'solver':16s} {'seconds':>9s} {'cpu s':>8s} {'max |x - x_clarabel|':>21s} "
+          f"{'objective gap':>14s} {'max violation':>14s}")
     for name in names:
         try:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             xs = [SOLVERS[name](qp) for qp in qps]
-            dt = time.perf_counter() - t
+            dt, dc = time.perf_counter() - t, time.process_time() - c
         except ImportError as e:
-            print(f"{name:14s} not importable: {e}")
+            print(f"{name:16s} not importable: {e}")
             continue
         dev = max(float(np.abs(x - r).max()) for x, r in zip(xs, ref))
         gap = max(float(((objective(qp, x) - f) / (1 + np.abs(f))).max())
                   for qp, x, f in zip(qps, xs, f_ref))
         vio = max(float(violation(qp, x).max()) for qp, x in zip(qps, xs))
-        print(f"{name:14s} {dt:9.2f} {dev:21.2e} {gap:14.2e} {vio:14.2e}")
+        print(f"{name:16s} {dt:9.2f} {dc:8.2f} {dev:21.2e} {gap:14.2e} {vio:14.2e}")
 
 
 if __name__ == "__main__":
-    K = int(sys.argv[1]) if len(sys.argv) > 1 else 1
-    J = int(sys.argv[2]) if len(sys.argv) > 2 else 60
-    main(K, J, sys.argv[3:] or list(SOLVERS))
+    args = sys.argv[1:]
+    proposal = "lane_graph"
+    if "--proposal" in args:
+        i = args.index("--proposal")
+        proposal = args[i + 1]
+        del args[i:i + 2]
+    K = int(args[0]) if len(args) > 0 else 1
+    J = int(args[1]) if len(args) > 1 else 60
+    main(K, J, args[2:] or list(SOLVERS), proposal)
