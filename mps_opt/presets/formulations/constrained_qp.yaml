@@ -7,8 +7,10 @@
 # set any of them here to override, e.g.  weights: {collision: 2.0}
 name: constrained_qp
 smoother: closed_form  # the unconstrained optimum that screens the QPs (run in float64)
-solver: clarabel     # interior point: 6x faster than OSQP here at the accuracy the agreement tests need;
-                     # batched_ipm agrees (< 3e-5 relative) at about the same speed (bench_core_opt.py constrained)
+solver: piqp         # PIQP, set up once per call and updated per QP. Full runs (mps-opt bench simulate
+                     # --rollouts 2, idm, bundled scene, one process): piqp 40.0 s, clarabel 80.5 s,
+                     # active_set 36.6 s (two_step 7.2 s). active_set is not the default: it reports
+                     # its re-solved QPs as "max_iterations->clarabel" statuses and fallbacks
 limits:
   enabled: true
   speed:          # m/s; null = no limit
