@@ -1,7 +1,9 @@
-"""The compiled inner loops of the f_O and f_C energies (numba): the pairwise tables of
-:func:`mps_opt.factors.pairwise.pair_tables` and the joint scorer's
-:func:`~mps_opt.factors.scoring.collision_energy` and
-:func:`~mps_opt.factors.scoring.obstacle_energy`.
+"""The compiled inner loops of the scorer (numba): the pairwise tables of
+:func:`mps_opt.factors.pairwise.pair_tables`; the joint scorer's passes over the states
+(:func:`~mps_opt.factors.scoring.field_energies`: headings, f_O and the f_C layout, then
+f_C, which :func:`~mps_opt.factors.scoring.collision_energy` also uses);
+:func:`~mps_opt.factors.scoring.obstacle_energy` from given headings; and the smooth
+energies of :func:`~mps_opt.factors.smooth.smoothing_energies`.
 
 ``_box_min_m2`` is the scalar form of :func:`mps_opt.factors.scoring.box_min_m2` (the
 smallest squared Mahalanobis radius of the 9 box points of agent m in agent i's field);
@@ -115,51 +117,6 @@ def _fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2,
 
 
 @numba.njit(cache=True, parallel=True)
-def _joint_collision(px, py, cs, sn, agent, kk, ii, mm, tt, starts, thr2, c2, out):
-    """out[k, j, i] += v_im^2 and out[k, j, m] += v_mi^2 for every near (k, pair, t) row
-    and every joint sample j (both agents take sample j): the joint scorer's f_C.
-
-    px, py, cs, sn: [K, N, F, J]; agent [N, 4] as :func:`fill_tables`; kk, ii, mm, tt [R]:
-    the near rows sorted by rollout, ``starts`` [K + 1] each rollout's first row; thr2 [R];
-    out [K, J, N] float64. Parallel over rollouts (a thread owns out[k]); rows in order.
-    """
-    K = out.shape[0]
-    J = out.shape[1]
-    cut = np.sqrt(c2)
-    for k in numba.prange(K):
-        for r in range(starts[k], starts[k + 1]):
-            i, m, t = ii[r], mm[r], tt[r]
-            isl_i, isw_i, hl_i, hw_i = agent[i, 0], agent[i, 1], agent[i, 2], agent[i, 3]
-            isl_m, isw_m, hl_m, hw_m = agent[m, 0], agent[m, 1], agent[m, 2], agent[m, 3]
-            r_m = np.sqrt(hl_m * hl_m + hw_m * hw_m) * max(isl_i, isw_i)
-            r_i = np.sqrt(hl_i * hl_i + hw_i * hw_i) * max(isl_m, isw_m)
-            cut_im = (cut + r_m) * (cut + r_m)
-            cut_mi = (cut + r_i) * (cut + r_i)
-            lim = thr2[r]
-            xi, yi, ci, si = px[k, i, t], py[k, i, t], cs[k, i, t], sn[k, i, t]
-            xm, ym, cm, sm = px[k, m, t], py[k, m, t], cs[k, m, t], sn[k, m, t]
-            for j in range(J):
-                dx = xm[j] - xi[j]
-                dy = ym[j] - yi[j]
-                if not (dx * dx + dy * dy < lim):
-                    continue
-                ux = (dx * ci[j] + dy * si[j]) * isl_i
-                uy = (dy * ci[j] - dx * si[j]) * isw_i
-                if ux * ux + uy * uy < cut_im:
-                    m2 = _box_min_m2(dx, dy, ci[j], si[j], cm[j], sm[j], isl_i, isw_i,
-                                     hl_m, hw_m)
-                    if m2 < c2:
-                        out[k, j, i] += np.exp(-m2)
-                ux = (dx * cm[j] + dy * sm[j]) * isl_m
-                uy = (dy * cm[j] - dx * sm[j]) * isw_m
-                if ux * ux + uy * uy < cut_mi:
-                    m2 = _box_min_m2(-dx, -dy, cm[j], sm[j], ci[j], si[j], isl_m, isw_m,
-                                     hl_i, hw_i)
-                    if m2 < c2:
-                        out[k, j, m] += np.exp(-m2)
-
-
-@numba.njit(cache=True, parallel=True)
 def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, out):
     """out[q] = exp(-min m^2) over the nearby road-edge points of state q (0 beyond the
     cutoff), for states q = start + 0.. of a flat [K, J, N, F] array.
@@ -225,11 +182,6 @@ def _launch(kernel, args):
 def fill_tables(*args):
     """:func:`_fill_tables`, one launch at a time."""
     _launch(_fill_tables, args)
-
-
-def joint_collision(*args):
-    """:func:`_joint_collision`, one launch at a time."""
-    _launch(_joint_collision, args)
 
 
 def obstacle_fields(*args):
@@ -317,14 +269,16 @@ def _state_pass(st, h0, ms2, cells, dense, grid, table_xy, lower, agent, c2, ob,
 
 @numba.njit(cache=True, parallel=True)
 def _collision_pass(px, py, cs, sn, agent, thr2, pres, c2, out):
-    """The joint scorer's f_C with its pruning, parallel over rollouts.
+    """The joint scorer's f_C with its pruning, parallel over rollouts: out[k, j, i] +=
+    v_im^2 and out[k, j, m] += v_mi^2 for every near (k, pair, t) and every joint sample
+    j (both agents take sample j).
 
     px, py, cs, sn [K, N, F, J] float32 (:func:`_state_pass`); agent [N, 4] as
     :func:`_fill_tables`; thr2 [N, N] float32 squared centre distance beyond which a pair
     has no energy; pres [K, N] bool; out [K, J, N] float64 (+=). Per rollout, the pairs
     (i < m) whose bounding boxes over the J samples come within reach at step t (a box
-    with a NaN is skipped) are evaluated sample by sample as :func:`_joint_collision`, in
-    the same (pair, step) order as the rows of ``scoring._near_rows``.
+    with a NaN is skipped) are evaluated sample by sample, in the same (pair, step) order
+    as the rows of ``scoring._near_rows``; a thread owns out[k].
     """
     K, N, F, J = px.shape
     cut = np.sqrt(c2)

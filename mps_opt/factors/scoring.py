@@ -14,8 +14,8 @@ the smallest Mahalanobis radius is needed. For the 9 box points ``c + a e1 + b e
 in i's frame) the minimum over a has the closed form ``min(0, |e1|^2 - 2 |c.e1 + b e1.e2|)``
 added to ``|c|^2 + b^2 |e2|^2 + 2 b c.e2``, so three candidates in b remain.
 
-The scorer's f_C runs in a compiled kernel (numba, parallel over rollouts); the plain
-numpy form of the same computation is kept as ``collision_energy_reference``.
+f_C runs in a compiled kernel (numba, parallel over rollouts); the plain numpy form of
+the same computation is kept as ``collision_energy_reference``.
 :func:`field_energies` is the joint scorer's path: headings, f_O and f_C from the states
 in two compiled passes (no per-step temporaries); it equals the headings of
 :func:`~mps_opt.kinematics.heading_from_velocity` followed by :func:`obstacle_energy` and
@@ -256,30 +256,26 @@ def collision_energy(xy: np.ndarray, heading: np.ndarray, length, width,
     """[K, J, N] per agent i: sum over steps and other agents m of max-field^2 of m's
     box points in i's field (unweighted). Shapes as :func:`obstacle_energy`.
 
-    The pruning of :func:`collision_energy_reference`, then a compiled kernel (numba)
-    parallel over rollouts; equal to the reference to float32 rounding."""
+    The pruning of :func:`collision_energy_reference` and the fields in the compiled
+    f_C pass of :func:`field_energies` (numba, parallel over rollouts), from given
+    headings; equal to the reference to float32 rounding."""
     K, J, N, F = heading.shape
     out = np.zeros((K, J, N), np.float64)
     if N < 2 or K * J * F == 0:
         return out
-    xy = np.asarray(xy)
-    rows = _near_rows(xy, length, width, params, present)
-    if rows is None:
-        return out
-    kk, ii, mm, tt, thr = rows
-    from mps_opt.factors._kernels import joint_collision
+    from mps_opt.factors._kernels import collision_pass
 
+    xy = np.asarray(xy)
     C, S = cos_sin if cos_sin is not None else (np.cos(heading), np.sin(heading))
     lay = lambda a: np.ascontiguousarray(np.moveaxis(a, 1, -1), dtype=np.float32)  # noqa: E731
     length = np.asarray(length, dtype=np.float64)
     width = np.asarray(width, dtype=np.float64)
     sl, sw = params.sigmas(length, width)
     agent = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1).astype(np.float32)
-    starts = np.searchsorted(kk, np.arange(K + 1)).astype(np.int64)
-    joint_collision(lay(xy[..., 0]), lay(xy[..., 1]), lay(C), lay(S), agent,
-                    kk.astype(np.int64), ii.astype(np.int64), mm.astype(np.int64),
-                    tt.astype(np.int64), starts, (thr[ii, mm] ** 2).astype(np.float32),
-                    np.float32(params.cutoff ** 2), out)
+    thr2 = (pair_thresholds(length, width, params) ** 2).astype(np.float32)
+    pres = np.ones((K, N), bool) if present is None else np.ascontiguousarray(present, bool)
+    collision_pass(lay(xy[..., 0]), lay(xy[..., 1]), lay(C), lay(S), agent, thr2, pres,
+                   np.float32(params.cutoff ** 2), out)
     return out
 
 
