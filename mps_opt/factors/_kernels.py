@@ -48,6 +48,22 @@ def _box_min_m2(dx, dy, ci, si, cm, sm, isl_i, isw_i, hl_m, hw_m):
     return best
 
 
+@numba.njit(cache=True, inline="always")
+def _cell_min_m2(table_xy, u, x, y, c, s, il, iw):
+    """The smallest m^2 of the points table_xy[u] in the field of a state at (x, y) with
+    heading cos / sin (c, s) and inverse sigmas il, iw (float32 arithmetic)."""
+    best = np.inf
+    for r in range(table_xy.shape[1]):
+        dx = table_xy[u, r, 0] - x
+        dy = table_xy[u, r, 1] - y
+        a = (dx * c + dy * s) * il
+        b = (dy * c - dx * s) * iw
+        m2 = a * a + b * b
+        if m2 < best:
+            best = m2
+    return best
+
+
 @numba.njit(cache=True, parallel=True)
 def _fill_tables(px, py, cs, sn, valid, agent, ek, ei, em, ptr, steps, thr2, c2, table):
     """table[e, a, b] += v_im^2 + v_mi^2 over the near steps of edge e.
@@ -127,7 +143,6 @@ def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, ou
     reach (m).
     """
     Q = p.shape[0]
-    k = table_xy.shape[1]
     for q in numba.prange(Q):
         u = cells[q]
         if u < 0:
@@ -135,17 +150,8 @@ def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, ou
         n = ((start + q) // F) % N
         if lower[u] >= agent[n, 2]:  # no point of the cell within the field's reach
             continue
-        il, iw = agent[n, 0], agent[n, 1]
-        x, y, cq, sq = p[q, 0], p[q, 1], c[q], s[q]
-        best = np.inf
-        for r in range(k):
-            dx = table_xy[u, r, 0] - x
-            dy = table_xy[u, r, 1] - y
-            a = (dx * cq + dy * sq) * il
-            b = (dy * cq - dx * sq) * iw
-            m2 = a * a + b * b
-            if m2 < best:
-                best = m2
+        best = _cell_min_m2(table_xy, u, p[q, 0], p[q, 1], c[q], s[q], agent[n, 0],
+                            agent[n, 1])
         if best < c2:
             out[q] = np.exp(-best)
 
@@ -213,7 +219,6 @@ def _state_pass(st, h0, ms2, cells, dense, grid, table_xy, lower, agent, c2, ob,
     lookup = cells.shape[0] == 0
     ox, oy, inv_cell = np.float32(grid[0]), np.float32(grid[1]), np.float32(grid[2])
     Gx, Gy = grid[3], grid[4]
-    kpts = table_xy.shape[1]
     for r in numba.prange(K * N * J):  # j fastest: neighbouring rows share layout lines
         k = r // (N * J)
         n = (r // J) % N
@@ -252,16 +257,7 @@ def _state_pass(st, h0, ms2, cells, dense, grid, table_xy, lower, agent, c2, ob,
                 u = cells[((k * J + j) * N + n) * F + t]
             if u < 0 or lower[u] >= agent[n, 2]:  # no point within the field's reach
                 continue
-            il, iw = agent[n, 0], agent[n, 1]
-            best = np.inf
-            for q in range(kpts):
-                dx = table_xy[u, q, 0] - x
-                dy = table_xy[u, q, 1] - y
-                a = (dx * c + dy * s) * il
-                b = (dy * c - dx * s) * iw
-                m2 = a * a + b * b
-                if m2 < best:
-                    best = m2
+            best = _cell_min_m2(table_xy, u, x, y, c, s, agent[n, 0], agent[n, 1])
             if best < c2:
                 acc += np.float64(np.float32(np.exp(-best)))
         ob[k, j, n] = acc
