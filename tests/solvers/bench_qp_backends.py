@@ -176,6 +176,9 @@ def main(K: int, J: int, names: list[str], proposal: str = "lane_graph") -> None
 
 
 if __name__ == "__main__":
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/: the scene helpers
     args = sys.argv[1:]
     proposal = "lane_graph"
     if "--proposal" in args:
