@@ -225,7 +225,11 @@ def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_p
     path = shard(tmp_path / "shard.tfrecord", 12)
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "mps_opt", "simulate", str(path), *SMALL,
+    # scenes of a few seconds each: with SMALL's sub-second scenes a loaded machine could
+    # finish all 12 before the signal lands
+    slower = ["--rollouts", "1", "--candidates", "30", "--horizon", "60", "--set",
+              "sim.steps=60", "--proposal", "constant_velocity"]
+    proc = subprocess.Popen([sys.executable, "-m", "mps_opt", "simulate", str(path), *slower,
                              "--workers", "2", "--out", str(out)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # its own group, as a terminal's job
