@@ -64,7 +64,8 @@ class OccupiedCells:
         bx, by = base // STRIDE, base % STRIDE
         d = int(np.ceil(reach / cell)) + 1
         Gx, Gy = int(shape[0]), int(shape[1])
-        if Gx * Gy <= min(_DILATE_MAX, max(_DENSE_MIN, DENSE_FACTOR * len(base) * (2 * d + 1) ** 2)):
+        budget = max(_DENSE_MIN, DENSE_FACTOR * len(base) * (2 * d + 1) ** 2)
+        if Gx * Gy <= min(_DILATE_MAX, budget):
             # a box of moderate size: the same cells as a square dilation of the point
             # cells on a boolean grid (two separable running maxima, O(box))
             from scipy.ndimage import maximum_filter1d

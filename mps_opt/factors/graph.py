@@ -207,12 +207,12 @@ class Scorer:
         return heading_from_velocity(states[..., 2:], h0, self.fields.min_speed
                                       ).astype(np.float32)
 
-    def _smooth(self, states, batch, ks: slice) -> dict:
-        cur = np.broadcast_to(batch.current[ks, None].astype(np.float32),
-                              states[ks].shape[:3] + (4,))
-        e = smoothing_energies(states[ks], batch.anchors[ks], batch.goals[ks], cur,
-                               self.weights.smoothing)
-        pres = batch.present[ks, None, :]
+    def _smooth(self, states, batch, energies=smoothing_energies) -> dict:
+        """factor -> [K, J, N] smooth energies by ``energies`` (absent agents: 0)."""
+        cur = np.broadcast_to(batch.current[:, None].astype(np.float32),
+                              states.shape[:3] + (4,))
+        e = energies(states, batch.anchors, batch.goals, cur, self.weights.smoothing)
+        pres = batch.present[:, None, :]
         return {k: np.where(pres, v, 0.0) for k, v in e.items()}
 
     def energies(self, states: np.ndarray, batch: CandidateBatch, scenario,
@@ -244,7 +244,7 @@ class Scorer:
                 secs["road_index"], secs["fields"] = t1 - t0, time.perf_counter() - t1
             t2 = time.perf_counter()
             if smooth:
-                per_agent.update(self._smooth(states, batch, slice(0, K)))
+                per_agent.update(self._smooth(states, batch))
             secs["smooth_energy"] = time.perf_counter() - t2
         secs["total"] = time.perf_counter() - t0
         self.seconds = secs
@@ -272,11 +272,7 @@ class Scorer:
             per_agent["collision"] = w.collision * collision_energy_reference(
                 xy, h, batch.length, batch.width, self.fields, batch.present, cs)
         if smooth:
-            cur = np.broadcast_to(batch.current[:, None].astype(np.float32), (K, J, N, 4))
-            e = smoothing_energies_reference(states, batch.anchors, batch.goals, cur,
-                                             self.weights.smoothing)
-            per_agent.update({k: np.where(batch.present[:, None, :], v, 0.0)
-                              for k, v in e.items()})
+            per_agent.update(self._smooth(states, batch, smoothing_energies_reference))
         return self._totals(per_agent, (K, J, N))
 
     @staticmethod

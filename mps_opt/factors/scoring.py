@@ -129,11 +129,17 @@ def field_energies(states: np.ndarray, heading0: np.ndarray, length, width,
     if use_ob:
         ob *= pres[:, None, :]
     if collision and N >= 2:
-        agent4 = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1
-                          ).astype(np.float32)
-        thr2 = (pair_thresholds(length, width, params) ** 2).astype(np.float32)
-        collision_pass(*lay, agent4, thr2, np.ascontiguousarray(pres), c2, col)
+        collision_pass(*lay, *_collision_agents(length, width, params),
+                       np.ascontiguousarray(pres), c2, col)
     return ob, col
+
+
+def _collision_agents(length: np.ndarray, width: np.ndarray, params: FieldParams):
+    """(agent [N, 4]: 1/sigma_l, 1/sigma_w, half length, half width; thr2 [N, N]: squared
+    centre distance beyond which a pair has no f_C energy), float32, for the f_C pass."""
+    sl, sw = params.sigmas(length, width)
+    agent = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1).astype(np.float32)
+    return agent, (pair_thresholds(length, width, params) ** 2).astype(np.float32)
 
 
 def obstacle_energy_reference(xy: np.ndarray, heading: np.ndarray, length, width,
@@ -270,11 +276,9 @@ def collision_energy(xy: np.ndarray, heading: np.ndarray, length, width,
     lay = lambda a: np.ascontiguousarray(np.moveaxis(a, 1, -1), dtype=np.float32)  # noqa: E731
     length = np.asarray(length, dtype=np.float64)
     width = np.asarray(width, dtype=np.float64)
-    sl, sw = params.sigmas(length, width)
-    agent = np.stack([1.0 / sl, 1.0 / sw, 0.5 * length, 0.5 * width], 1).astype(np.float32)
-    thr2 = (pair_thresholds(length, width, params) ** 2).astype(np.float32)
     pres = np.ones((K, N), bool) if present is None else np.ascontiguousarray(present, bool)
-    collision_pass(lay(xy[..., 0]), lay(xy[..., 1]), lay(C), lay(S), agent, thr2, pres,
+    collision_pass(lay(xy[..., 0]), lay(xy[..., 1]), lay(C), lay(S),
+                   *_collision_agents(length, width, params), pres,
                    np.float32(params.cutoff ** 2), out)
     return out
 
