@@ -222,11 +222,11 @@ def test_load_scenario_seeks_to_its_record(tmp_path):
 
 
 def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_path):
-    path = shard(tmp_path / "shard.tfrecord", 12)
+    path = shard(tmp_path / "shard.tfrecord", 40)
     out = tmp_path / "run"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     # scenes of a few seconds each: with SMALL's sub-second scenes a loaded machine could
-    # finish all 12 before the signal lands
+    # finish them all before the signal lands (it did, twice, on the first run in a fresh clone)
     slower = ["--rollouts", "1", "--candidates", "30", "--horizon", "60", "--set",
               "sim.steps=60", "--proposal", "constant_velocity"]
     proc = subprocess.Popen([sys.executable, "-m", "mps_opt", "simulate", str(path), *slower,
@@ -241,7 +241,7 @@ def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_p
     assert proc.returncode == 130, err
     assert err.strip().splitlines() == ["mps-opt simulate: interrupted"]
     done = sorted(out.glob("*.rollouts.binproto"))
-    assert 1 <= len(done) < 12
+    assert 1 <= len(done) < 40
     from mps_opt.rollouts import read_rollouts
 
     for p in done:
