@@ -12,17 +12,10 @@ tests check the tables against the joint scorer, which uses the array form.
 
 from __future__ import annotations
 
-import pickle
-import threading
-from contextlib import contextmanager
-
 import numba
 import numpy as np
 
-# numba's parallel kernels may be launched from the scorer's threads; its fallback
-# threading layer (workqueue) must not run two launches at once, so every launch holds
-# this lock (the kernels are parallel inside).
-_LAUNCH = threading.Lock()
+from mps_opt.compiled import launch as _launch
 
 
 @numba.njit(cache=True, inline="always")
@@ -154,35 +147,6 @@ def _obstacle_fields(p, c, s, cells, table_xy, lower, agent, start, N, F, c2, ou
                             agent[n, 1])
         if best < c2:
             out[q] = np.exp(-best)
-
-
-_UNCACHED: dict = {}
-
-
-@contextmanager
-def kernel_threads(n: int):
-    """Launches of this thread use at most ``n`` threads (numba's pool size caps it)."""
-    prev = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(prev)
-
-
-def _launch(kernel, args):
-    """Run a cached kernel, one launch at a time. A cache file that cannot be read (cut
-    by a concurrent writer, or stale after an upgrade) is not fatal: the kernel is
-    compiled afresh in this process, without the cache."""
-    with _LAUNCH:
-        fn = _UNCACHED.get(kernel, kernel)
-        try:
-            fn(*args)
-        except (pickle.UnpicklingError, EOFError, OSError):
-            if fn is not kernel:
-                raise
-            fn = _UNCACHED[kernel] = numba.njit(parallel=True)(kernel.py_func)
-            fn(*args)
 
 
 def fill_tables(*args):

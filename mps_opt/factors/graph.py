@@ -227,7 +227,7 @@ class Scorer:
         """
         import time
 
-        from mps_opt.factors._kernels import kernel_threads
+        from mps_opt.compiled import kernel_threads
 
         K, J, N, F = batch.shape
         per_agent: dict[str, np.ndarray] = {}

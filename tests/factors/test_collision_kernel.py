@@ -52,7 +52,7 @@ def test_compiled_obstacle_energy_equals_reference(real_history, real_scenario):
 def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch):
     import pickle
 
-    from mps_opt.factors import _kernels
+    from mps_opt import compiled
 
     calls = []
 
@@ -64,13 +64,13 @@ def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch):
             raise pickle.UnpicklingError("pickle data was truncated")
 
     broken = Broken()
-    monkeypatch.setattr(_kernels.numba, "njit", lambda **kw: (lambda f: f))
+    monkeypatch.setattr(compiled.numba, "njit", lambda **kw: (lambda f: f))
     out = np.zeros(1)
-    _kernels._launch(broken, (out,))
+    compiled.launch(broken, (out,))
     assert calls == [1] and out[0] == 7.0
-    _kernels._launch(broken, (out,))  # the fresh copy is kept: no second failing call
+    compiled.launch(broken, (out,))  # the fresh copy is kept: no second failing call
     assert calls == [1]
-    _kernels._UNCACHED.pop(broken)
+    compiled._UNCACHED.pop(broken)
 
 
 def test_scorer_equals_its_numpy_reference(real_history, real_scenario):

@@ -1,0 +1,47 @@
+"""Launching the compiled (numba) kernels of every layer: one launch at a time, a bounded
+thread count, and a fallback when numba's on-disk cache cannot be read.
+
+The scorer's kernels (:mod:`mps_opt.factors._kernels`) and the solver kernels
+(:mod:`mps_opt.solvers._ipm_kernel`) share this module, so the rule holds across layers:
+numba's fallback threading layer (workqueue) must not run two parallel launches at once
+(a formulation may score in one thread while a backend solves in another), so every
+launch holds one process-wide lock; the kernels are parallel inside.
+"""
+
+from __future__ import annotations
+
+import pickle
+import threading
+from contextlib import contextmanager
+
+import numba
+
+_LAUNCH = threading.Lock()
+_UNCACHED: dict = {}
+
+
+@contextmanager
+def kernel_threads(n: int):
+    """Launches of this thread use at most ``n`` threads (numba's pool size caps it)."""
+    prev = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(prev)
+
+
+def launch(kernel, args):
+    """Run a cached ``numba.njit(parallel=True, cache=True)`` kernel, one launch at a
+    time. A cache file that cannot be read (cut by a concurrent writer, or stale after an
+    upgrade) is not fatal: the kernel is compiled afresh in this process, without the
+    cache."""
+    with _LAUNCH:
+        fn = _UNCACHED.get(kernel, kernel)
+        try:
+            return fn(*args)
+        except (pickle.UnpicklingError, EOFError, OSError):
+            if fn is not kernel:
+                raise
+            fn = _UNCACHED[kernel] = numba.njit(parallel=True)(kernel.py_func)
+            return fn(*args)
