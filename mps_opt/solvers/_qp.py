@@ -16,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Protocol
 
 import numpy as np
+import scipy.sparse as sp
 
 from mps_opt.lowering import smoothing_to_qp
 from mps_opt.problems import (ProblemClass, QuadraticProgram, SmoothingProblem, SolveResult,
@@ -289,3 +290,77 @@ class FallbackQPBackend(QPBackendBase):
             statuses[b] = SolveStatus(s)
         iters[retry] = np.maximum(iters[retry], res.iterations)
         return resolved
+
+
+class KernelPattern:
+    """What the compiled QP kernels need of a QP's sparsity pattern: A in CSR order
+    (``const`` values, and in ``slot`` for each entry the column of its per-item value
+    or -1), P as a band (``P_band[j (p+1) + k] = P[j + k, j]``), and the bandwidth p of
+    P + A'A in the given variable order."""
+
+    def __init__(self, qp: QuadraticProgram, A_varies):
+        """A_varies: [nnz] mask of the A entries (CSC order) whose value differs between
+        items (or None)."""
+        n = qp.num_variables
+        self.n = n
+        Pu = sp.triu(qp.P, format="csc")
+        Pu.sort_indices()
+        A = qp.A.tocsc()
+        A.sort_indices()
+        p_i = np.asarray(Pu.indices, np.int64)
+        p_j = np.repeat(np.arange(n), np.diff(Pu.indptr))
+        bw = int((p_j - p_i).max()) if Pu.nnz else 0
+        self.p_bandwidth = bw  # of P alone
+        # CSC entry e -> its place in CSR order (a tracer through the conversion)
+        tracer = sp.csc_matrix((np.arange(1, A.nnz + 1, dtype=float), A.indices, A.indptr),
+                               shape=A.shape).tocsr()
+        tracer.sort_indices()
+        order = tracer.data.astype(np.int64) - 1  # CSR position -> CSC entry
+        self.indptr = tracer.indptr.astype(np.int64)
+        self.cols = tracer.indices.astype(np.int64)
+        rows = np.repeat(np.arange(A.shape[0]), np.diff(self.indptr))
+        if A.nnz:
+            lo = np.full(A.shape[0], n)
+            hi = np.full(A.shape[0], -1)
+            np.minimum.at(lo, rows, self.cols)
+            np.maximum.at(hi, rows, self.cols)
+            has = hi >= 0
+            if has.any():
+                bw = max(bw, int((hi[has] - lo[has]).max()))
+        self.bandwidth = p = bw
+        vary = np.zeros(A.nnz, bool) if A_varies is None else np.asarray(A_varies, bool)
+        slot_csc = np.full(A.nnz, -1, np.int64)
+        slot_csc[vary] = np.arange(int(vary.sum()))
+        self.slot = slot_csc[order]
+        self.const = np.where(vary, 0.0, A.data)[order]
+        self.p_pos = p_i * (p + 1) + (p_j - p_i)  # flat band index of each triu P entry
+        band = np.zeros(n * (p + 1))
+        np.add.at(band, self.p_pos, Pu.data)
+        self.P_band = band
+        own = np.zeros(n * (self.p_bandwidth + 1))  # the band of P at its own width
+        np.add.at(own, p_i * (self.p_bandwidth + 1) + (p_j - p_i), Pu.data)
+        self.P_own_band = own
+
+    def bands(self, Pv: np.ndarray | None) -> np.ndarray:
+        """[1, n (p+1)] the shared band of P, or [B, n (p+1)] from per-item values [B, nnz]."""
+        if Pv is None:
+            return self.P_band[None]
+        out = np.zeros((len(Pv), self.P_band.size))
+        np.add.at(out, (slice(None), self.p_pos), Pv)
+        return out
+
+
+def kernel_pattern(qp: QuadraticProgram, Av: np.ndarray | None):
+    """(:class:`KernelPattern` of ``qp``, the per-item values [B, nv] of the A entries
+    that differ between items or None). Av: [B, nnz] per-item A values (CSC data order)
+    or None; entries equal in every item join the constant part."""
+    import dataclasses
+
+    vary = None
+    if Av is not None and len(Av):
+        vary = (Av != Av[:1]).any(0)
+        A = qp.A.copy()
+        A.data = Av[0].copy()
+        qp = dataclasses.replace(qp, A=A, A_values=None)
+        Av = np.ascontiguousarray(Av[:, vary]) if vary.any() else None
+    return KernelPattern(qp, vary), Av

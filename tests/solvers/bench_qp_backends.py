@@ -131,6 +131,7 @@ def daqp_dense(qp):
 
 SOLVERS = {"clarabel": backend("clarabel"),
            "batched_ipm": backend("batched_ipm"),  # its preset: unfinished items re-solved
+           "batched_ipm_2": backend("batched_ipm", threads=THREADS),
            "active_set": backend("active_set"),
            "active_set_piqp": backend("active_set", fallback="piqp"),
            "piqp": backend("piqp"),

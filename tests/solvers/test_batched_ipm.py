@@ -14,7 +14,7 @@ from mps_opt.formulations._constrained import (constrained_smoothing_qp, family_
 from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_constrained
 from mps_opt.problems import QuadraticProgram, SolveStatus
 from mps_opt.solvers import registry
-from mps_opt.solvers.batched_ipm import _band_cholesky, _band_solve
+from mps_opt.solvers._ipm_kernel import _band_cholesky, _band_mult, _band_solve
 from mps_opt.build import build_formulation
 
 from .common import dense_reference, random_smoothing, real_smoothing, relative_deviation
@@ -27,24 +27,29 @@ def _ipm(**opts):
     return registry.get_backend("batched_ipm", **opts)
 
 
-def test_band_cholesky_solves_random_banded_spd():
+def test_band_kernels_multiply_factor_and_solve_random_banded_spd():
     rng = np.random.default_rng(0)
-    n, p, B = 30, 4, 5
-    dense = np.zeros((B, n, n))
-    for k in range(p + 1):
-        v = rng.normal(size=(B, n - k))
-        dense[:, np.arange(k, n), np.arange(n - k)] = v
-    dense = dense @ np.swapaxes(dense, 1, 2) + np.eye(n)  # SPD, bandwidth 2p
-    p2 = 2 * p
-    ab = np.zeros((n + p2, p2 + 1, B))
-    for k in range(p2 + 1):
-        ab[:n - k, k] = dense[:, np.arange(k, n), np.arange(n - k)].T
-    ab[n:, 0] = 1.0
-    b = rng.normal(size=(n, B))
-    assert _band_cholesky(ab, p2, n).all()
-    x = _band_solve(ab, p2, n, b)
-    ref = np.linalg.solve(dense, b.T[..., None])[..., 0]
-    np.testing.assert_allclose(x.T, ref, rtol=1e-8, atol=1e-10)
+    n, p = 30, 4
+    for _ in range(3):
+        dense = np.zeros((n, n))
+        for k in range(p + 1):
+            dense[np.arange(k, n), np.arange(n - k)] = rng.normal(size=n - k)
+        dense = dense @ dense.T + np.eye(n)  # SPD, bandwidth 2p
+        p2 = 2 * p
+        ab = np.zeros((n, p2 + 1))
+        for k in range(p2 + 1):
+            ab[:n - k, k] = dense[np.arange(k, n), np.arange(n - k)]
+        ab = ab.reshape(-1)
+        b = rng.normal(size=n)
+        out = np.empty(n)
+        _band_mult(ab, p2, n, b, out)
+        np.testing.assert_allclose(out, dense @ b, rtol=1e-12, atol=1e-12)
+        assert _band_cholesky(ab, p2, n)
+        x = b.copy()
+        _band_solve(ab, p2, n, x)
+        np.testing.assert_allclose(x, np.linalg.solve(dense, b), rtol=1e-8, atol=1e-10)
+    bad = np.zeros(n * (p2 + 1))  # not positive definite: refused, not a NaN factor
+    assert not _band_cholesky(bad, p2, n)
 
 
 def test_smoothing_equals_closed_form_and_dense_reference():
