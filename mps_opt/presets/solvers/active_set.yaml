@@ -1,13 +1,14 @@
-# Batched primal-dual active set in numpy: all QPs of a call share P (dense P^-1 once per
-# call), each item solves only its binding rows; every answer is checked on the KKT
-# conditions, and items without a verified optimum are re-solved by the fallback.
+# Batched dual active set (Goldfarb-Idnani), compiled: all QPs of a call share P (its
+# banded Cholesky factor once per call), each item pays only for its binding rows; every
+# answer is checked on the KKT conditions, and items without a verified optimum are
+# re-solved by the fallback.
 name: active_set
-max_iter: 25
+max_iter: 1000
+max_active: 320
 tol_feas: 1.0e-9
 tol_dual: 1.0e-9
-regularization: 1.0e-12
-max_entries: 4000000
-max_rows: 4000
-max_variables: 2000
+dependence: 1.0e-10
+max_bandwidth: 64
+threads: 1
 fallback: clarabel
 retry_failed: true

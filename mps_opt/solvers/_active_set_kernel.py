@@ -1,0 +1,291 @@
+"""The compiled inner loop of :mod:`mps_opt.solvers.active_set`: the dual active-set
+method of Goldfarb and Idnani for one strictly convex QP, run for every item of a batch
+in parallel (numba ``prange``, one item per task).
+
+Per item: ``min 0.5 x'Px + q'x  s.t.  g_i . x <= h_i`` over the one-sided rows (the
+finite upper sides ``a_r x <= u_r`` and lower sides ``-a_r x <= -l_r`` of A's rows; an
+equality row is its two sides). With ``C = P^-1`` (applied as a banded solve with the
+Cholesky factor of P, shared by every item) and ``c_i = C g_i`` the method starts at the
+unconstrained optimum ``x = -C q`` with no active row and repeats: take the most violated row p; with the active set W and the Cholesky factor L
+of ``M_W = G_W C G_W'``,
+
+    r = M_W^-1 G_W c_p,    d = c_p - sum_w r_w c_w,    (G d)_p = g_p . d,
+
+step ``x -= t d``, ``lambda_W -= t r``, ``lambda_p += t`` with t the smaller of the full
+step ``t2 = violation_p / (G d)_p`` (p becomes tight and joins W) and the partial step
+``t1 = min_{w: r_w > 0} lambda_w / r_w`` (that row's multiplier reaches 0 and it leaves
+W; then the same p again). Every step keeps the KKT stationarity and the dual signs, and
+the objective grows, so the method ends (in exact arithmetic) at the optimum or proves
+the QP infeasible (p depends on W, ``(G d)_p ~ 0``, and no row can leave).
+
+A step costs O(|W|^2 + n p + nnz(A)) (p: the band of P); the set of a constrained smoothing QP holds a few to a
+few tens of rows, so an item costs well under an interior point's factorizations.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from mps_opt.solvers._ipm_kernel import _band_mult, _band_solve
+
+OPTIMAL, MAX_ITERATIONS, NUMERICAL_ERROR, INFEASIBLE = 0, 1, 2, 3
+
+
+@numba.njit(cache=True, inline="always")
+def _row_dot(indptr, cols, a, r, sign, v):
+    """sign * a_r . v."""
+    acc = 0.0
+    for e in range(indptr[r], indptr[r + 1]):
+        acc += a[e] * v[cols[e]]
+    return sign * acc
+
+
+@numba.njit(cache=True, inline="always")
+def _add_row(indptr, cols, a, r, coef, out):
+    """out += coef * a_r."""
+    for e in range(indptr[r], indptr[r + 1]):
+        out[cols[e]] += coef * a[e]
+
+
+@numba.njit(cache=True)
+def _drop(L, k, kb):
+    """The Cholesky factor of M_W without row and column kb, in place in the first k - 1
+    rows of L (O(k^2): the rows below kb shift up, and the block they leave gets the
+    rank-one update with the dropped column, by Givens rotations)."""
+    v = np.empty(k)
+    for i in range(kb + 1, k):
+        v[i - 1] = L[i, kb]
+    for i in range(kb, k - 1):
+        for j in range(kb):
+            L[i, j] = L[i + 1, j]
+        for j in range(kb, i + 1):
+            L[i, j] = L[i + 1, j + 1]
+    for j in range(kb, k - 1):
+        ljj = L[j, j]
+        r = np.sqrt(ljj * ljj + v[j] * v[j])
+        c = r / ljj
+        s = v[j] / ljj
+        L[j, j] = r
+        for i in range(j + 1, k - 1):
+            L[i, j] = (L[i, j] + s * v[i]) / c
+            v[i] = c * v[i] - s * L[i, j]
+
+
+@numba.njit(cache=True)
+def _grow(arr, cap):
+    out = np.empty(cap, arr.dtype)
+    out[:len(arr)] = arr
+    return out
+
+
+@numba.njit(cache=True)
+def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, tol_dual,
+                dependence, max_iter, max_active):
+    """One item; x [n] gets the answer. Returns (status, steps).
+
+    C v is never a matrix product: it is a banded solve with the factor Lb of P
+    (O(n p)), so a step costs O(|W|^2 + n p + nnz(A)) and no [n, n] matrix is formed."""
+    n = len(q)
+    m = len(indptr) - 1
+    a = np.empty(len(cols))
+    for e in range(len(cols)):
+        a[e] = const[e] if slot[e] < 0 else av[slot[e]]
+    bscale = 0.0
+    for r in range(m):
+        if np.isfinite(u[r]) and abs(u[r]) < 1e5:
+            bscale = max(bscale, abs(u[r]))
+        if np.isfinite(l[r]) and abs(l[r]) < 1e5:
+            bscale = max(bscale, abs(l[r]))
+    tolp = tol_feas * (1.0 + bscale)
+    for i in range(n):
+        x[i] = -q[i]
+    _band_solve(Lb, p, n, x)  # the unconstrained optimum
+    Ax = np.empty(m)
+    limit = min(max_active, n)
+    cap = min(limit, 32)  # grown by doubling: most sets are small
+    wrow = np.empty(cap, np.int64)
+    wsign = np.empty(cap)
+    lam = np.empty(cap)
+    r_w = np.empty(cap)
+    y = np.empty(cap)
+    L = np.empty((cap, cap))
+    cp = np.empty(n)
+    d = np.empty(n)
+    inw_u = np.zeros(m, np.bool_)
+    inw_l = np.zeros(m, np.bool_)
+    k = 0
+    steps = 0
+    status = -1
+    for r in range(m):
+        acc = 0.0
+        for e in range(indptr[r], indptr[r + 1]):
+            acc += a[e] * x[cols[e]]
+        Ax[r] = acc
+    while status < 0:
+        # the most violated side not in W
+        best = tolp
+        prow = -1
+        psign = 1.0
+        for r in range(m):
+            if not inw_u[r] and Ax[r] - u[r] > best:
+                best = Ax[r] - u[r]
+                prow = r
+                psign = 1.0
+            if not inw_l[r] and l[r] - Ax[r] > best:
+                best = l[r] - Ax[r]
+                prow = r
+                psign = -1.0
+        if prow < 0:
+            status = OPTIMAL
+            break
+        if k >= limit:
+            status = NUMERICAL_ERROR
+            break
+        if k >= cap:
+            cap = min(limit, 2 * cap)
+            wrow, wsign, lam = _grow(wrow, cap), _grow(wsign, cap), _grow(lam, cap)
+            r_w, y = _grow(r_w, cap), _grow(y, cap)
+            L2 = np.empty((cap, cap))
+            L2[:k, :k] = L[:k, :k]
+            L = L2
+        for i in range(n):
+            cp[i] = 0.0
+        _add_row(indptr, cols, a, prow, psign, cp)
+        _band_solve(Lb, p, n, cp)  # c_p = C g_p
+        gpcp = _row_dot(indptr, cols, a, prow, psign, cp)
+        lam_p = 0.0
+        while True:
+            steps += 1
+            if steps > max_iter:
+                status = MAX_ITERATIONS
+                break
+            # r = M_W^-1 G_W c_p (y = L^-1 G_W c_p on the way: the new row of L)
+            for i in range(k):
+                acc = _row_dot(indptr, cols, a, wrow[i], wsign[i], cp)
+                for t in range(i):
+                    acc -= L[i, t] * y[t]
+                y[i] = acc / L[i, i]
+            for i in range(k - 1, -1, -1):
+                acc = y[i]
+                for t in range(i + 1, k):
+                    acc -= L[t, i] * r_w[t]
+                r_w[i] = acc / L[i, i]
+            # d = C (g_p - G_W' r)
+            for i in range(n):
+                d[i] = 0.0
+            _add_row(indptr, cols, a, prow, psign, d)
+            for w in range(k):
+                _add_row(indptr, cols, a, wrow[w], -wsign[w] * r_w[w], d)
+            _band_solve(Lb, p, n, d)
+            gd_p = _row_dot(indptr, cols, a, prow, psign, d)
+            dependent = not (gd_p > dependence * gpcp)
+            viol = psign * (Ax[prow] - (u[prow] if psign > 0 else l[prow]))
+            t2 = np.inf if dependent else max(viol, 0.0) / gd_p
+            t1 = np.inf
+            kb = -1
+            for w in range(k):
+                if r_w[w] > 0.0:
+                    ratio = lam[w] / r_w[w]
+                    if ratio < t1:
+                        t1 = ratio
+                        kb = w
+            if t1 == np.inf and t2 == np.inf:
+                status = INFEASIBLE
+                break
+            t = min(t1, t2)
+            if not dependent:
+                for i in range(n):
+                    x[i] -= t * d[i]
+                for r in range(m):
+                    acc = 0.0
+                    for e in range(indptr[r], indptr[r + 1]):
+                        acc += a[e] * d[cols[e]]
+                    Ax[r] -= t * acc
+            for w in range(k):
+                lam[w] -= t * r_w[w]
+            lam_p += t
+            if t2 <= t1:  # p joins W
+                s2 = gpcp
+                for i in range(k):
+                    s2 -= y[i] * y[i]
+                if not (s2 > 0.0):
+                    s2 = gd_p  # the same Schur complement, computed through d
+                if not (s2 > 0.0):
+                    status = NUMERICAL_ERROR
+                    break
+                for i in range(k):
+                    L[k, i] = y[i]
+                L[k, k] = np.sqrt(s2)
+                wrow[k] = prow
+                wsign[k] = psign
+                lam[k] = lam_p
+                if psign > 0:
+                    inw_u[prow] = True
+                else:
+                    inw_l[prow] = True
+                k += 1
+                break
+            # row kb leaves W (its multiplier reached 0); then p again
+            if wsign[kb] > 0:
+                inw_u[wrow[kb]] = False
+            else:
+                inw_l[wrow[kb]] = False
+            _drop(L, k, kb)
+            for w in range(kb, k - 1):
+                wrow[w] = wrow[w + 1]
+                wsign[w] = wsign[w + 1]
+                lam[w] = lam[w + 1]
+            k -= 1
+    if status == OPTIMAL:
+        # verified on the KKT conditions of the original QP at x recomputed from the
+        # multipliers: x = C (-q - G_W' lambda)
+        gl = np.zeros(n)
+        lmax = 0.0
+        lmin = 0.0
+        for w in range(k):
+            lmax = max(lmax, abs(lam[w]))
+            lmin = min(lmin, lam[w])
+            _add_row(indptr, cols, a, wrow[w], wsign[w] * lam[w], gl)
+        for i in range(n):
+            x[i] = -q[i] - gl[i]
+        _band_solve(Lb, p, n, x)
+        worst = 0.0
+        for r in range(m):
+            acc = 0.0
+            for e in range(indptr[r], indptr[r + 1]):
+                acc += a[e] * x[cols[e]]
+            worst = max(worst, max(acc - u[r], l[r] - acc))
+        px = np.empty(n)
+        _band_mult(Pb, p, n, x, px)
+        res = 0.0
+        scale = 0.0
+        for i in range(n):
+            res = max(res, abs(px[i] + q[i] + gl[i]))
+            scale = max(scale, max(abs(q[i]), max(abs(px[i]), abs(gl[i]))))
+        ok = (worst <= tolp and lmin >= -tol_dual * (1.0 + lmax)
+              and res <= tol_dual * (1.0 + scale))
+        if not ok:
+            status = NUMERICAL_ERROR
+    return status, steps
+
+
+@numba.njit(cache=True, parallel=True)
+def _solve_batch(items, q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
+                 tol_dual, dependence, max_iter, max_active, status, iters):
+    """The items ``items`` of the batch, in place in x [B, n], status and iters [B]
+    (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; Pb / Lb [n (p+1)] the
+    band of P and of its Cholesky factor)."""
+    for t in numba.prange(len(items)):
+        b = items[t]
+        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], Pb, Lb, p, indptr, cols,
+                             const, slot, tol_feas, tol_dual, dependence, max_iter, max_active)
+        status[b] = st
+        iters[b] = it
+
+
+def solve_batch(*args):
+    """:func:`_solve_batch`, one launch at a time (see :mod:`mps_opt.compiled`)."""
+    from mps_opt.compiled import launch
+
+    launch(_solve_batch, args)
