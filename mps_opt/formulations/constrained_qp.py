@@ -149,19 +149,35 @@ def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: 
 
 def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
                       history: SceneHistory, smoothed: np.ndarray):
-    """(states [K, J, N, F, 4] frame, status Counter, fallbacks, iterations, qp count)."""
+    """(states [K, J, N, F, 4] frame, status Counter, fallbacks, iterations, qp count).
+
+    Status counts, fallbacks and the qp count are per trajectory, except the backends'
+    re-solves (``"<status>-><fallback>"``), which are per distinct QP. A trajectory's QP is
+    a function of its agent, current state, anchors and goal only, and candidates repeat an agent's future often (one
+    rollout of the bundled scene: about 1,000 distinct (agent, anchors) of 3,000; at the
+    first replan the rollouts share their current state too), so each distinct one is
+    screened and solved once and its answer shared."""
     K, J, N, F = batch.shape
     lim = trajectory_limits(cfg, batch, history, history.scenario)
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
     flat = lambda a, tail: np.ascontiguousarray(np.broadcast_to(a, (K, J, N) + tail)  # noqa: E731
                                                 ).reshape((-1,) + tail)
-    args = dict(speed_max=flat(lim["speed_max"], ()), accel_max=flat(lim["accel_max"], ()),
-                road_normal=flat(lim["road_normal"], (F, 2)),
-                road_point=flat(lim["road_point"], (F, 2)), road_on=flat(lim["road_on"], (F,)),
-                road_clearance=flat(lim["road_clearance"], ()))
-    X0 = smoothed.reshape(-1, F, 4).astype(np.float64)
+    anchors = np.asarray(batch.anchors, np.float64).reshape(-1, F, 2)
+    goals = np.asarray(batch.goals, np.float64).reshape(-1, 2)
     c = flat(cur, (4,)).astype(np.float64)
     present = flat(np.broadcast_to(batch.present[:, None], (K, J, N)), ())
+    agent = flat(np.arange(N, dtype=np.float64), ())
+    rep, inverse = distinct_rows(np.concatenate([agent[:, None], c, anchors.reshape(-1, 2 * F),
+                                                 goals], 1))
+    mult = np.bincount(inverse, minlength=len(rep))  # trajectories per distinct QP
+    args = dict(speed_max=flat(lim["speed_max"], ())[rep],
+                accel_max=flat(lim["accel_max"], ())[rep],
+                road_normal=flat(lim["road_normal"], (F, 2))[rep],
+                road_point=flat(lim["road_point"], (F, 2))[rep],
+                road_on=flat(lim["road_on"], (F,))[rep],
+                road_clearance=flat(lim["road_clearance"], ())[rep])
+    X0 = smoothed.reshape(-1, F, 4).astype(np.float64)[rep]
+    c, present = c[rep], present[rep]
     v = None
     if cfg.screen:
         v = violations(X0, c, dt=batch.dt, sides=cfg.limits.polygon_sides, **args)
@@ -169,25 +185,36 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
                           | (v["road_edge"] > cfg.tolerance))
     else:
         need = present.copy()
-    counts = Counter({SolveStatus.OPTIMAL.value: int((present & ~need).sum())})
+    counts = Counter({SolveStatus.OPTIMAL.value: int(mult[present & ~need].sum())})
     states = X0.copy()
     idx = np.flatnonzero(need)
     fallbacks = iterations = 0
     if len(idx):
         sub = {k: v[idx] for k, v in args.items()}
-        qp = constrained_smoothing_qp(
-            np.asarray(batch.anchors, np.float64).reshape(-1, F, 2)[idx],
-            np.asarray(batch.goals, np.float64).reshape(-1, 2)[idx], c[idx],
-            batch_weights(cfg), sides=cfg.limits.polygon_sides, initial=X0[idx], **sub)
+        qp = constrained_smoothing_qp(anchors[rep[idx]], goals[rep[idx]], c[idx],
+                                      batch_weights(cfg), sides=cfg.limits.polygon_sides,
+                                      initial=X0[idx], **sub)
         sol, st, iterations, resolved = _solve_screened(cfg, backend, qp, v, idx, c[idx], sub,
                                                         batch.dt)
         good = np.array([SolveStatus(s).ok for s in st], bool)
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
-        fallbacks = int((~good).sum()) + sum(resolved.values())
-        counts.update(SolveStatus(s).value for s in st)
+        w = mult[idx]
+        fallbacks = int(w[~good].sum()) + sum(resolved.values())
+        for s_, k_ in zip(st, w):
+            counts[SolveStatus(s_).value] += int(k_)
         counts.update(resolved)  # solves the backend handed to its own fallback
-    return states.reshape(K, J, N, F, 4), counts, fallbacks, iterations, len(idx)
+    return (states[inverse].reshape(K, J, N, F, 4), counts, fallbacks, iterations,
+            int(mult[idx].sum()))
+
+
+def distinct_rows(keys: np.ndarray):
+    """(rep [U] index of the first row of each distinct row of keys [B, D], inverse [B]
+    the distinct row of each row): rows are equal when their bytes are."""
+    keys = np.ascontiguousarray(keys)
+    view = keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
+    _, rep, inverse = np.unique(view, return_index=True, return_inverse=True)
+    return rep, inverse.reshape(-1)
 
 
 def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub, dt):

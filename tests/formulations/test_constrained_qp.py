@@ -158,3 +158,48 @@ def test_real_scene_limits_hold():
                    lim["road_normal"][0, j], lim["road_point"][0, j], lim["road_on"][0, j],
                    lim["road_clearance"][0, j], 0.1)
     assert max(x.max() for x in v.values()) < 1e-4
+
+
+def test_each_distinct_trajectory_qp_is_solved_once():
+    # candidate 1 repeats candidate 0 for every agent: its QPs are the same problems, so
+    # the backend sees each once and both candidates get the same states; the counts stay
+    # per trajectory
+    import dataclasses
+
+    from formulations.bench_core_opt import smoothed_scene
+    from mps_opt.formulations.constrained_qp import solve_constrained
+
+    hist, _, batch, smooth = smoothed_scene(1, 3, F=40)
+    K, J, N, F = batch.shape
+    anchors = np.array(batch.anchors)
+    goals = np.array(batch.goals)
+    anchors[:, 1], goals[:, 1], smooth = anchors[:, 0], goals[:, 0], smooth.copy()
+    smooth[:, 1] = smooth[:, 0]
+    batch = dataclasses.replace(batch, anchors=anchors, goals=goals)
+    inner = registry.get_backend("clarabel")
+    seen = []
+
+    class Recorder:
+        name, problem_classes = "recorder", inner.problem_classes
+
+        def solve(self, qp, **kw):
+            seen.append(qp.batch_shape[0])
+            return inner.solve(qp, **kw)
+
+    cfg = ConstrainedQPConfig(screen_families=False)
+    states, counts, fallbacks, _, nqp = solve_constrained(cfg, Recorder(), batch, hist, smooth)
+    np.testing.assert_array_equal(states[:, 1], states[:, 0])
+    assert fallbacks == 0 and sum(counts.values()) == int(batch.present.sum()) * J
+    lim = trajectory_limits(cfg, batch, hist, hist.scenario)
+    per_candidate, distinct = [], set()
+    for j in range(J):
+        v = violations(smooth[0, j].astype(np.float64), batch.current[0].astype(np.float64),
+                       dt=batch.dt, **{k: a[0, j] for k, a in lim.items()})
+        need = (v["speed"] > cfg.tolerance) | (v["acceleration"] > cfg.tolerance) \
+            | (v["road_edge"] > cfg.tolerance)
+        need &= batch.present[0]
+        per_candidate.append(int(need.sum()))
+        distinct.update((n, anchors[0, j, n].tobytes(), goals[0, j, n].tobytes())
+                        for n in np.flatnonzero(need))
+    assert nqp == sum(per_candidate) and per_candidate[0] > 0  # trajectories, duplicates too
+    assert sum(seen) == len(distinct) <= nqp - per_candidate[1]  # none solved twice
