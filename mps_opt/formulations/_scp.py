@@ -147,7 +147,15 @@ def _pairs(X, H, scene: CandidateScene, reach: float):
         e = np.zeros(0, np.int64)
         return e, e, e, np.zeros(0), np.zeros((0, 2))
     diag = 0.5 * np.hypot(scene.length, scene.width)
-    d = X[iu, :, :2] - X[ju, :, :2]
+    # pairs whose position boxes over the horizon, grown by the reach, do not meet are
+    # never near: most pairs of a scene, left out before the per-step test (which keeps
+    # the same (pair, step) order on the rest)
+    xy = X[..., :2]
+    lo, hi = xy.min(1), xy.max(1)  # [N, 2]
+    gap = np.maximum(lo[iu] - hi[ju], lo[ju] - hi[iu]).max(-1)
+    cand = gap < diag[iu] + diag[ju] + reach
+    iu, ju = iu[cand], ju[cand]
+    d = xy[iu] - xy[ju]
     near = (d ** 2).sum(-1) < ((diag[iu] + diag[ju] + reach) ** 2)[:, None]
     p, t = np.nonzero(near)
     i, j = iu[p], ju[p]
@@ -242,20 +250,26 @@ def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
     return (pi, pj, pt, paxis, hi_ + hj_ + need), (ri, rt, rn, rc, rh), excluded
 
 
-def _components(N: int, pairs, road) -> list[np.ndarray]:
+def _components(N: int, pairs, road) -> tuple[list[np.ndarray], np.ndarray]:
     """Agents coupled by pair rows, as connected components (each is an independent QP:
-    the objective is separable per agent and a row couples only its pair)."""
+    the objective is separable per agent and a row couples only its pair): (agents of
+    each component, label [N] = the component index of each agent, -1 uninvolved)."""
     from scipy.sparse.csgraph import connected_components
 
     pi, pj = pairs[0], pairs[1]
     involved = np.zeros(N, bool)
     involved[pi] = involved[pj] = involved[road[0]] = True
     if not involved.any():
-        return []
+        return [], np.full(N, -1)
     g = sp.coo_matrix((np.ones(len(pi)), (pi, pj)), shape=(N, N))
     _, label = connected_components(g, directed=False)
     label = np.where(involved, label, -1)
-    return [np.flatnonzero(label == c) for c in np.unique(label[label >= 0])]
+    ids = np.unique(label[label >= 0])
+    # renumber to 0.. in the order of the components (the order they are solved in)
+    remap = np.full(label.max() + 2, -1)
+    remap[ids] = np.arange(len(ids))
+    label = remap[label]
+    return [np.flatnonzero(label == c) for c in range(len(ids))], label
 
 
 @functools.lru_cache(maxsize=8)
@@ -266,74 +280,94 @@ def _smoothing_matrices(F: int, weights: SmoothingWeights):
 
 @functools.lru_cache(maxsize=256)
 def _joint_hessian(F: int, weights: SmoothingWeights, na: int, ns: int, slack_weight: float):
-    """The QP Hessian of na agents and ns slacks (block diagonal), cached by shape: the
-    sparse assembly cost more than many of the solves."""
+    """The QP Hessian of na agents and ns slacks (block diagonal: the smoothing Hessian
+    P1 [4F, 4F] of each agent, then ``slack_weight`` on each slack), cached by shape. Its
+    CSC arrays are written directly (P1's repeated with shifted row indices): scipy's
+    kron / block_diag cost more than many of the solves."""
     P1 = _smoothing_matrices(F, weights)[0]
-    P = sp.block_diag([sp.kron(sp.eye(na), P1, format="csc"),
-                       slack_weight * sp.eye(ns, format="csc")], format="csc")
-    P.sort_indices()
+    nv, k = P1.shape[0], P1.nnz
+    shift = np.arange(na)[:, None]
+    data = np.concatenate([np.tile(P1.data, na), np.full(ns, float(slack_weight))])
+    indices = np.concatenate([(P1.indices[None] + nv * shift).reshape(-1),
+                              na * nv + np.arange(ns)]).astype(np.int32)
+    indptr = np.concatenate([(P1.indptr[:-1][None] + k * shift).reshape(-1),
+                             na * k + np.arange(ns + 1)]).astype(np.int32)
+    n = na * nv + ns
+    P = sp.csc_matrix((data, indices, indptr), shape=(n, n))
+    P.has_sorted_indices = True
     return P
 
 
+def smoothing_linear_terms(scene: CandidateScene, weights: SmoothingWeights) -> np.ndarray:
+    """[N, 4F] linear term q of each agent's smoothing energy (local positions): it
+    depends on the candidate only, so it is computed once, not per QP."""
+    F = scene.anchors.shape[1]
+    _, J, w = _smoothing_matrices(F, weights)
+    b = smoothing_rhs(scene.anchors, scene.goals, scene.current, weights.dt)
+    return smoothing_q(J, w, b)
+
+
+def _csc(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape) -> sp.csc_matrix:
+    """The CSC matrix of distinct (row, col) entries, sorted within columns, explicit
+    zeros kept: what ``sp.csc_matrix((vals, (rows, cols)))`` gives, without its COO
+    round trip (which cost more than many of the QP solves)."""
+    order = np.lexsort((rows, cols))
+    indptr = np.zeros(shape[1] + 1, np.int32)
+    np.cumsum(np.bincount(cols, minlength=shape[1]), out=indptr[1:])
+    A = sp.csc_matrix((vals[order], rows[order].astype(np.int32), indptr), shape=shape)
+    A.has_sorted_indices = True
+    return A
+
+
 def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings,
-                  radius: float, agents: np.ndarray, pairs, road, slack_weight: float):
-    """The convexified QP of one component (agents [na]); variables: their states
-    (positions local to s^0, layout of mps_opt.lowering), then one slack per row."""
+                  radius: float, agents: np.ndarray, pm: np.ndarray, rm: np.ndarray,
+                  pairs, road, slack_weight: float, q_smooth: np.ndarray):
+    """The convexified QP of one component (agents [na]; pm, rm: its pair and road rows
+    among ``pairs`` and ``road``); variables: their states (positions local to s^0,
+    layout of mps_opt.lowering), then one slack per row. q_smooth [N, 4F]: see
+    :func:`smoothing_linear_terms`.
+
+    Rows: pair rows, road rows (each with its slack), slack >= 0, then the trust box of
+    every position (agent, step, axis)."""
     N, F = X.shape[:2]
-    pm = np.isin(pairs[0], agents)
-    rm = np.isin(road[0], agents)
     pi, pj, pt, paxis, pext = (a[pm] for a in pairs)
     ri, rt, rn, rc, rh = (a[rm] for a in road)
     na = len(agents)
     slot = np.full(N, -1)
     slot[agents] = np.arange(na)
     nv = 4 * F
-    P1, J, w = _smoothing_matrices(F, weights)
     m, mr = len(pi), len(ri)
     ns = m + mr
     # a small quadratic on the slacks keeps ADMM well conditioned (the merit and the
     # model stay the exact L1 penalty)
     P = _joint_hessian(F, weights, na, ns, slack_weight)
-    b = smoothing_rhs(scene.anchors[agents], scene.goals[agents], scene.current[agents],
-                      weights.dt)
-    q = np.concatenate([smoothing_q(J, w, b).reshape(-1), np.full(ns, s.penalty)])
+    q = np.concatenate([q_smooth[agents].reshape(-1), np.full(ns, s.penalty)])
     p0 = scene.current[:, :2]
-    var = lambda a, t, k: slot[a] * nv + 4 * t + k  # noqa: E731  (t 0-based)
-    rows, cols, vals, lo, hi = [], [], [], [], []
-    if m:
-        rr = np.arange(m)
-        for k in (0, 1):
-            rows += [rr, rr]; cols += [var(pi, pt, k), var(pj, pt, k)]
-            vals += [paxis[:, k], -paxis[:, k]]
-        rows.append(rr); cols.append(na * nv + rr); vals.append(np.ones(m))
-        lo.append(pext - (paxis * (p0[pi] - p0[pj])).sum(-1))  # pext: h_i + h_j + need
-        hi.append(np.full(m, np.inf))
-    if mr:
-        rr = m + np.arange(mr)
-        for k in (0, 1):
-            rows.append(rr); cols.append(var(ri, rt, k)); vals.append(rn[:, k])
-        rows.append(rr); cols.append(na * nv + rr); vals.append(np.ones(mr))
-        lo.append((rn * (rc - p0[ri])).sum(-1) + rh + scene.road_need[ri])
-        hi.append(np.full(mr, np.inf))
-    r = ns
-    rows.append(r + np.arange(ns)); cols.append(na * nv + np.arange(ns)); vals.append(np.ones(ns))
-    lo.append(np.zeros(ns)); hi.append(np.full(ns, np.inf))
-    r += ns
+    ci = slot[pi] * nv + 4 * pt  # column of x_i(t); + 1 for y
+    cj = slot[pj] * nv + 4 * pt
+    cr = slot[ri] * nv + 4 * rt
+    rp, rr = np.arange(m), m + np.arange(mr)
+    slack = na * nv + np.arange(ns)
+    npos = na * F * 2
+    trust_cols = (np.arange(na * F) * 4)[:, None] + np.arange(2)  # [na F, 2] x, y columns
+    rows = np.concatenate([rp, rp, rp, rp, rp, rr, rr, rr, np.arange(ns) + ns,
+                           2 * ns + np.arange(npos)])
+    cols = np.concatenate([ci, cj, ci + 1, cj + 1, slack[:m], cr, cr + 1, slack[m:], slack,
+                           trust_cols.reshape(-1)])
+    vals = np.concatenate([paxis[:, 0], -paxis[:, 0], paxis[:, 1], -paxis[:, 1], np.ones(m),
+                           rn[:, 0], rn[:, 1], np.ones(mr), np.ones(ns), np.ones(npos)])
+    A = _csc(rows, cols, vals, (2 * ns + npos, na * nv + ns))
     loc = X[agents].copy()
     loc[..., :2] -= p0[agents][:, None]
-    a_idx = np.repeat(np.arange(na), F * 2)
-    t_idx = np.tile(np.repeat(np.arange(F), 2), na)
-    k_idx = np.tile([0, 1], na * F)
-    cols_t = a_idx * nv + 4 * t_idx + k_idx
-    pos = loc[a_idx, t_idx, k_idx]
-    rows.append(r + np.arange(len(cols_t))); cols.append(cols_t); vals.append(np.ones(len(cols_t)))
-    lo.append(pos - radius); hi.append(pos + radius)
-    r += len(cols_t)
-    A = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(r, na * nv + ns))
-    l, u = np.concatenate(lo), np.concatenate(hi)
+    pos = loc[..., :2].reshape(-1)
+    l = np.concatenate([pext - (paxis * (p0[pi] - p0[pj])).sum(-1),  # pext: h_i + h_j + need
+                        (rn * (rc - p0[ri])).sum(-1) + rh + scene.road_need[ri],
+                        np.zeros(ns), pos - radius])
+    u = np.concatenate([np.full(2 * ns, np.inf), pos + radius])
     x0 = np.concatenate([loc.reshape(-1), np.zeros(ns)])
-    x0[na * nv:] = np.maximum(l[:ns] - A[:ns] @ x0, 0.0)
+    # (A x0)[:ns] sums the same entries in the same order as A[:ns] @ x0, without the
+    # row slicing
+    x0[na * nv:] = np.maximum(l[:ns] - (A @ x0)[:ns], 0.0)
     return QuadraticProgram(P=P, q=q, A=A, l=l, u=u, initial=x0)
 
 
@@ -401,6 +435,7 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
     QPs, accepted steps, merit, violation)."""
     t_start = time.perf_counter()
     F = X.shape[1]
+    q_smooth = smoothing_linear_terms(scene, weights)
     f, v = merit(X, scene, weights, s)
     radius = s.trust_radius
     iters = accepted = failures = 0
@@ -413,14 +448,16 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
             status = SolveStatus.TIME_LIMIT
             break
         pairs, road, excluded = _rows(X, scene, s, radius)
-        comps = _components(X.shape[0], pairs, road)
+        comps, label = _components(X.shape[0], pairs, road)
         if not comps:
             break  # nothing can be violated within reach: the smoothing optimum stands
         new = X.copy()
         slack_sum = 0.0
         failed = None
-        qps = [_component_qp(X, scene, weights, s, radius, agents, pairs, road,
-                             s.slack_quadratic) for agents in comps]
+        pl, rl = label[pairs[0]], label[road[0]]
+        qps = [_component_qp(X, scene, weights, s, radius, agents, pl == c, rl == c, pairs,
+                             road, s.slack_quadratic, q_smooth)
+               for c, agents in enumerate(comps)]
         # the components are independent QPs: solved concurrently (the backends release
         # the GIL), read in order with the same stop-at-the-first-failure rule
         results = _solve_all(backend, qps, qp_options, s.qp_threads)
@@ -438,7 +475,7 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
             ns = qp.num_variables - na * 4 * F
             xs = x.copy()
             xs[na * 4 * F:] = 0.0
-            lhs = qp.A[:ns] @ xs
+            lhs = (qp.A @ xs)[:ns]  # the same sums as qp.A[:ns] @ xs, no row slicing
             slack_sum += float(np.maximum(qp.l[:ns] - lhs, 0.0).sum())
         iters += 1
         if failed is not None:

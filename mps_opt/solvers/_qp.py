@@ -16,6 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Protocol
 
 import numpy as np
+import scipy.sparse as sp
 
 from mps_opt.lowering import smoothing_to_qp
 from mps_opt.problems import (ProblemClass, QuadraticProgram, SmoothingProblem, SolveResult,
@@ -126,6 +127,20 @@ def qp_result(qp, x: np.ndarray, statuses, iters: np.ndarray, todo: np.ndarray,
                        else overall_status(statuses), iterations=int(iters.max()) if B else 0,
                        seconds=time.perf_counter() - start, backend=backend,
                        statuses=statuses.reshape(batch), extras=extras)
+
+
+def upper_triangle(P) -> sp.csc_matrix:
+    """The upper triangle (diagonal included) of a CSC matrix with sorted indices, as CSC
+    with sorted indices: what ``sp.triu(P, format="csc")`` gives (same entries in the same
+    order, explicit zeros kept), by filtering P's arrays instead of a COO round trip."""
+    n = P.shape[1]
+    col = np.repeat(np.arange(n), np.diff(P.indptr))
+    keep = P.indices <= col
+    indptr = np.zeros(n + 1, P.indptr.dtype)
+    np.cumsum(np.bincount(col[keep], minlength=n), out=indptr[1:])
+    U = sp.csc_matrix((P.data[keep], P.indices[keep], indptr), shape=P.shape)
+    U.has_sorted_indices = True
+    return U
 
 
 def anchor_states(anchors: np.ndarray, current: np.ndarray, dt: float) -> np.ndarray:

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import QPBackendBase, solve_qp_batched
+from mps_opt.solvers._qp import QPBackendBase, solve_qp_batched, upper_triangle
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -52,13 +52,25 @@ def _status(val) -> SolveStatus:
     }.get(S(val), SolveStatus.NUMERICAL_ERROR)
 
 
+_ALGEBRA: list = []  # OSQP's default algebra, looked up once per process
+
+
+def _algebra() -> str:
+    """OSQP's default linear-algebra backend. ``osqp.OSQP()`` without one looks it up by
+    trying to import the optional CUDA and MKL modules, a failed import (a file system
+    search) per solver object, which cost more than small solves."""
+    if not _ALGEBRA:
+        from osqp.interface import default_algebra
+
+        _ALGEBRA.append(default_algebra())
+    return _ALGEBRA[0]
+
+
 class _OsqpItemSolver:
     def __init__(self, qp: QuadraticProgram, cfg: OsqpConfig):
         import osqp
-        import scipy.sparse as sp
 
-        self._P = sp.triu(qp.P, format="csc")
-        self._P.sort_indices()
+        self._P = upper_triangle(qp.P)
         self._A = qp.A.copy()
         self._settings = dict(
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
@@ -79,7 +91,7 @@ class _OsqpItemSolver:
                 P = P.copy(); P.data = np.asarray(P_values, float)
             if A_values is not None:
                 A = A.copy(); A.data = np.asarray(A_values, float)
-            solver = self._osqp.OSQP()
+            solver = self._osqp.OSQP(algebra=_algebra())
             solver.setup(P, q, A, l, u, **self._settings)
             self._solver = solver
         else:
