@@ -57,10 +57,10 @@ def test_min_speed_has_one_home():
 def test_formulations_receive_constructed_backends():
     from mps_opt.build import build_formulation, load_formulation
     from mps_opt.solvers.closed_form import ClosedFormBackend
-    from mps_opt.solvers.piqp_ import PiqpBackend
+    from mps_opt.solvers.active_set import ActiveSetBackend
 
     cq = load_formulation("constrained_qp")
-    assert isinstance(cq.backend, PiqpBackend)
+    assert isinstance(cq.backend, ActiveSetBackend)
     # the screening smoother is the preset's closed form, in float64 (fixed by the slot)
     assert isinstance(cq.smoother, ClosedFormBackend) and cq.smoother.config.dtype == "float64"
     # a solver that cannot solve the slot's problem class is refused before any scenario

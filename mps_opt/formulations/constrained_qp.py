@@ -85,7 +85,7 @@ class RoadEdgeConstraintConfig(_Strict):
 
 class ConstrainedQPConfig(FormulationConfig):
     name: str = "constrained_qp"
-    solver: str = "clarabel"
+    solver: str = "active_set"
     smoother: str = "closed_form"  # the unconstrained optimum (run in float64)
     limits: LimitsConfig = LimitsConfig()
     road_edge: RoadEdgeConstraintConfig = RoadEdgeConstraintConfig()

@@ -57,7 +57,7 @@ class ActiveSetConfig(SolverConfig):
     tol_feas: float = 1e-9  # primal residual relative to (1 + the finite bounds)
     tol_dual: float = 1e-9  # dual sign and stationarity, relative (see the module docstring)
     max_bandwidth: int = 64  # of P (the unconstrained optimum by a banded solve)
-    threads: int = 1  # items solved at once (numba threads)
+    threads: int = 2  # items solved at once (numba threads)
     fallback: str = "clarabel"
     retry_failed: bool = True  # items without a verified optimum are re-solved by fallback
 

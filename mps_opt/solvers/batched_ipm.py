@@ -57,7 +57,7 @@ class BatchedIpmConfig(SolverConfig):
     tol_gap_abs: float = 1e-10
     tol_gap_rel: float = 1e-11
     max_iter: int = 60
-    threads: int = 1  # items solved at once (numba threads)
+    threads: int = 2  # items solved at once (numba threads)
     max_bandwidth: int = 48
     fallback: str = "clarabel"  # backend for patterns with a wider band
     retry_failed: bool = True  # items that end without OPTIMAL are re-solved by fallback

@@ -7,10 +7,10 @@
 # set any of them here to override, e.g.  weights: {collision: 2.0}
 name: constrained_qp
 smoother: closed_form  # the unconstrained optimum that screens the QPs (run in float64)
-solver: piqp         # PIQP, set up once per call and updated per QP. Full runs (mps-opt bench simulate
-                     # --rollouts 2, idm, bundled scene, one process): piqp 40.0 s, clarabel 80.5 s,
-                     # active_set 36.6 s (two_step 7.2 s). active_set is not the default: it reports
-                     # its re-solved QPs as "max_iterations->clarabel" statuses and fallbacks
+solver: active_set   # compiled dual active set, every answer KKT-verified (clarabel re-solves the
+                     # rest). Full runs (mps-opt bench simulate --rollouts 2, lane_graph, bundled
+                     # scene, one process): active_set 29.5 s, piqp 40.0 s, batched_ipm 41.0 s
+                     # (warm two_step 3.4 s); see README "Every formulation side by side"
 limits:
   enabled: true
   speed:          # m/s; null = no limit

@@ -9,6 +9,6 @@ tol_feas: 1.0e-9
 tol_dual: 1.0e-9
 dependence: 1.0e-10
 max_bandwidth: 64
-threads: 1
+threads: 2          # items solved at once (numba threads; the machine has 2 cores)
 fallback: clarabel
 retry_failed: true

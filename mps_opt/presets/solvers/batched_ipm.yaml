@@ -7,7 +7,7 @@ tol_gap_abs: 1.0e-10
 tol_gap_rel: 1.0e-11
 max_iter: 60
 min_batch: 0
-threads: 1
+threads: 2          # items solved at once (numba threads; the machine has 2 cores)
 max_bandwidth: 48
 fallback: clarabel
 retry_failed: true
