@@ -79,13 +79,45 @@ def _grow(arr, cap):
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _pair_c(indptr, cols, a, r1, s1, r2, s2, C):
+    """g_1 C g_2 for the rows (r1, sign s1) and (r2, s2), from C's entries."""
+    acc = 0.0
+    for e in range(indptr[r1], indptr[r1 + 1]):
+        row = C[cols[e]]
+        inner = 0.0
+        for f in range(indptr[r2], indptr[r2 + 1]):
+            inner += a[f] * row[cols[f]]
+        acc += a[e] * inner
+    return s1 * s2 * acc
+
+
+@numba.njit(cache=True, inline="always")
+def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
+    """x = C (-q - G_W' lambda) (a banded solve) and Ax = A x: the primal point of the
+    multipliers, exact (no drift from accumulated steps)."""
+    n = len(q)
+    for i in range(n):
+        x[i] = -q[i]
+    for w in range(k):
+        _add_row(indptr, cols, a, wrow[w], -wsign[w] * lam[w], x)
+    _band_solve(Lb, p, n, x)
+    for r in range(len(indptr) - 1):
+        acc = 0.0
+        for e in range(indptr[r], indptr[r + 1]):
+            acc += a[e] * x[cols[e]]
+        Ax[r] = acc
+
+
 @numba.njit(cache=True)
-def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, tol_dual,
-                dependence, max_iter, max_active):
+def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
+                tol_dual, dependence, max_iter, max_active):
     """One item; x [n] gets the answer. Returns (status, steps).
 
-    C v is never a matrix product: it is a banded solve with the factor Lb of P
-    (O(n p)), so a step costs O(|W|^2 + n p + nnz(A)) and no [n, n] matrix is formed."""
+    The entries of M_W come from C's entries (O(nnz(g_i) nnz(g_j)) each); the primal
+    point is only formed when a row joins W (a banded solve with the factor Lb of P and
+    one product with A), so a step that drops a row costs O(|W|^2) and one that adds a
+    row O(|W|^2 + |W| nnz(g)^2 + n p + nnz(A))."""
     n = len(q)
     m = len(indptr) - 1
     a = np.empty(len(cols))
@@ -98,9 +130,6 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
         if np.isfinite(l[r]) and abs(l[r]) < 1e5:
             bscale = max(bscale, abs(l[r]))
     tolp = tol_feas * (1.0 + bscale)
-    for i in range(n):
-        x[i] = -q[i]
-    _band_solve(Lb, p, n, x)  # the unconstrained optimum
     Ax = np.empty(m)
     limit = min(max_active, n)
     cap = min(limit, 32)  # grown by doubling: most sets are small
@@ -109,19 +138,14 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
     lam = np.empty(cap)
     r_w = np.empty(cap)
     y = np.empty(cap)
+    gcp = np.empty(cap)
     L = np.empty((cap, cap))
-    cp = np.empty(n)
-    d = np.empty(n)
     inw_u = np.zeros(m, np.bool_)
     inw_l = np.zeros(m, np.bool_)
     k = 0
     steps = 0
     status = -1
-    for r in range(m):
-        acc = 0.0
-        for e in range(indptr[r], indptr[r + 1]):
-            acc += a[e] * x[cols[e]]
-        Ax[r] = acc
+    _primal(q, indptr, cols, a, 0, wrow, wsign, lam, Lb, p, x, Ax)  # unconstrained optimum
     while status < 0:
         # the most violated side not in W
         best = tolp
@@ -145,15 +169,14 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
         if k >= cap:
             cap = min(limit, 2 * cap)
             wrow, wsign, lam = _grow(wrow, cap), _grow(wsign, cap), _grow(lam, cap)
-            r_w, y = _grow(r_w, cap), _grow(y, cap)
+            r_w, y, gcp = _grow(r_w, cap), _grow(y, cap), _grow(gcp, cap)
             L2 = np.empty((cap, cap))
             L2[:k, :k] = L[:k, :k]
             L = L2
-        for i in range(n):
-            cp[i] = 0.0
-        _add_row(indptr, cols, a, prow, psign, cp)
-        _band_solve(Lb, p, n, cp)  # c_p = C g_p
-        gpcp = _row_dot(indptr, cols, a, prow, psign, cp)
+        gpcp = _pair_c(indptr, cols, a, prow, psign, prow, psign, C)
+        for w in range(k):  # the new column of M_W: G_W C g_p
+            gcp[w] = _pair_c(indptr, cols, a, wrow[w], wsign[w], prow, psign, C)
+        viol = best  # g_p x - h_p, followed along the steps (g_p . d = (G d)_p)
         lam_p = 0.0
         while True:
             steps += 1
@@ -162,7 +185,7 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
                 break
             # r = M_W^-1 G_W c_p (y = L^-1 G_W c_p on the way: the new row of L)
             for i in range(k):
-                acc = _row_dot(indptr, cols, a, wrow[i], wsign[i], cp)
+                acc = gcp[i]
                 for t in range(i):
                     acc -= L[i, t] * y[t]
                 y[i] = acc / L[i, i]
@@ -171,16 +194,11 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
                 for t in range(i + 1, k):
                     acc -= L[t, i] * r_w[t]
                 r_w[i] = acc / L[i, i]
-            # d = C (g_p - G_W' r)
-            for i in range(n):
-                d[i] = 0.0
-            _add_row(indptr, cols, a, prow, psign, d)
-            for w in range(k):
-                _add_row(indptr, cols, a, wrow[w], -wsign[w] * r_w[w], d)
-            _band_solve(Lb, p, n, d)
-            gd_p = _row_dot(indptr, cols, a, prow, psign, d)
+            # (G d)_p = g_p C g_p - (G_W C g_p)' M_W^-1 (G_W C g_p): the Schur complement
+            gd_p = gpcp
+            for i in range(k):
+                gd_p -= y[i] * y[i]
             dependent = not (gd_p > dependence * gpcp)
-            viol = psign * (Ax[prow] - (u[prow] if psign > 0 else l[prow]))
             t2 = np.inf if dependent else max(viol, 0.0) / gd_p
             t1 = np.inf
             kb = -1
@@ -195,28 +213,14 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
                 break
             t = min(t1, t2)
             if not dependent:
-                for i in range(n):
-                    x[i] -= t * d[i]
-                for r in range(m):
-                    acc = 0.0
-                    for e in range(indptr[r], indptr[r + 1]):
-                        acc += a[e] * d[cols[e]]
-                    Ax[r] -= t * acc
+                viol -= t * gd_p
             for w in range(k):
                 lam[w] -= t * r_w[w]
             lam_p += t
             if t2 <= t1:  # p joins W
-                s2 = gpcp
-                for i in range(k):
-                    s2 -= y[i] * y[i]
-                if not (s2 > 0.0):
-                    s2 = gd_p  # the same Schur complement, computed through d
-                if not (s2 > 0.0):
-                    status = NUMERICAL_ERROR
-                    break
                 for i in range(k):
                     L[k, i] = y[i]
-                L[k, k] = np.sqrt(s2)
+                L[k, k] = np.sqrt(gd_p)
                 wrow[k] = prow
                 wsign[k] = psign
                 lam[k] = lam_p
@@ -225,6 +229,7 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
                 else:
                     inw_l[prow] = True
                 k += 1
+                _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
                 break
             # row kb leaves W (its multiplier reached 0); then p again
             if wsign[kb] > 0:
@@ -236,6 +241,7 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
                 wrow[w] = wrow[w + 1]
                 wsign[w] = wsign[w + 1]
                 lam[w] = lam[w + 1]
+                gcp[w] = gcp[w + 1]
             k -= 1
     if status == OPTIMAL:
         # verified on the KKT conditions of the original QP at x recomputed from the
@@ -271,14 +277,14 @@ def _solve_item(q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas, 
 
 
 @numba.njit(cache=True, parallel=True)
-def _solve_batch(items, q, l, u, av, x, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
+def _solve_batch(items, q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
                  tol_dual, dependence, max_iter, max_active, status, iters):
     """The items ``items`` of the batch, in place in x [B, n], status and iters [B]
-    (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; Pb / Lb [n (p+1)] the
-    band of P and of its Cholesky factor)."""
+    (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; C [n, n] = P^-1, Pb / Lb
+    [n (p+1)] the band of P and of its Cholesky factor)."""
     for t in numba.prange(len(items)):
         b = items[t]
-        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], Pb, Lb, p, indptr, cols,
+        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], C, Pb, Lb, p, indptr, cols,
                              const, slot, tol_feas, tol_dual, dependence, max_iter, max_active)
         status[b] = st
         iters[b] = it

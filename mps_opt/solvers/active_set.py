@@ -10,7 +10,8 @@ starts at the unconstrained optimum and only pays for the rows that bind.
 Algorithm (per item; :mod:`mps_opt.solvers._active_set_kernel` has the steps): the
 dual method of Goldfarb and Idnani on the one-sided rows ``g_i . x <= h_i`` (finite
 upper bounds: g = a, h = u; finite lower bounds: g = -a, h = -l; an equality row is its
-two sides), ``P^-1`` applied as a banded solve with P's Cholesky factor (shared). It adds the most violated row, takes
+two sides) and the shared ``C = P^-1`` (dense, from P's banded Cholesky factor; the
+entries of ``G_W C G_W'`` are read from it, and the primal point is a banded solve). It adds the most violated row, takes
 partial steps that drop the rows whose multiplier reaches zero, and keeps the KKT
 stationarity and the dual signs at every step; it ends at the optimum or with a proof
 of infeasibility. The answer is then *verified* on the KKT conditions of the original
@@ -62,6 +63,27 @@ class ActiveSetConfig(SolverConfig):
     retry_failed: bool = True  # items without a verified optimum are re-solved by fallback
 
 
+_INVERSES: dict = {}  # P^-1 by the bytes of P's band factor (every call of a run shares P)
+
+
+def _inverse(Lb: np.ndarray, p: int, n: int) -> np.ndarray:
+    """[n, n] C = P^-1 from the band factor Lb of P (banded solves of the unit vectors),
+    kept for the next call with the same P."""
+    key = (n, p, Lb.tobytes())
+    C = _INVERSES.get(key)
+    if C is None:
+        from mps_opt.solvers._ipm_kernel import _band_solve
+
+        C = np.eye(n)
+        for i in range(n):
+            _band_solve(Lb, p, n, C[i])
+        C = np.ascontiguousarray(0.5 * (C + C.T))
+        if len(_INVERSES) > 8:
+            _INVERSES.clear()
+        _INVERSES[key] = C
+    return C
+
+
 _STATUS = [SolveStatus.OPTIMAL, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR,
            SolveStatus.INFEASIBLE]
 
@@ -107,11 +129,12 @@ class ActiveSetBackend(FallbackQPBackend):
             Lb = Pb.copy()
             if not _band_cholesky(Lb, pat.p_bandwidth, n):
                 return self._unsupported(qp, "P is not positive definite", cfg, t0)
+            C = _inverse(Lb, pat.p_bandwidth, n)
             code = np.zeros(B, np.int64)
             its = np.zeros(B, np.int64)
             av = Av if Av is not None else np.zeros((B, 0))
             with kernel_threads(cfg.threads), np.errstate(all="ignore"):
-                solve_batch(todo.astype(np.int64), q, l, u, av, x, Pb, Lb, pat.p_bandwidth,
+                solve_batch(todo.astype(np.int64), q, l, u, av, x, C, Pb, Lb, pat.p_bandwidth,
                             pat.indptr, pat.cols, pat.const, pat.slot, cfg.tol_feas,
                             cfg.tol_dual, cfg.dependence, cfg.max_iter, cfg.max_active, code,
                             its)
