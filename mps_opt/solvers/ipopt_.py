@@ -4,11 +4,15 @@ NLP (:class:`~mps_opt.problems.TrajectoryNLP`).
 Every NLP is built once per shape with CasADi parameters for the data (q, A's values;
 anchors, goals, current state, headings, road-edge points, ...) and cached; re-solves
 only pass new parameter values and bounds. QPs are built in SX (scalar nodes: fastest
-evaluation). The factor-graph NLP is built from vector-valued MX nodes by default
-(``graph: mx``): in SX it has a node per pair point, and building plus differentiating
-that graph took ~20 s on the 50-agent scene (MX: ~1 s); ``graph: sx`` keeps the scalar
-expansion for small problems. ``mumps_pivot_order`` 5 (METIS) is the default: it was 1.5-3x faster than the
-default ordering on these banded problems (the pip CasADi ships MUMPS only, no HSL).
+evaluation). The factor-graph NLP (``graph: kernels``, the default) hands IPOPT its
+gradient and Hessian assembled from per-term SX kernels mapped over the pairs and edge
+points (:func:`mps_opt.factors.symbolic.functions`): on the 50-agent scene that built in
+~0.3 s and evaluated the Hessian in ~15 ms, against ~1.1 s and ~80 ms for CasADi's AD of
+the vector-MX graph (``graph: mx``; ``graph: sx``, the scalar expansion, took ~20 s to
+build). The pair and edge index lists are part of the structure (they fix the Hessian's
+sparsity), so a solver is reused only for a repeated structure. ``mumps_pivot_order`` 5
+(METIS) is the default: it was 1.5-3x faster than the default ordering on these banded
+problems (the pip CasADi ships MUMPS only, no HSL).
 
 The NLP objective (``TrajectoryNLP``), per agent i of the candidate and step t:
 
@@ -32,6 +36,7 @@ direction is not smooth at low speed).
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 import numpy as np
 
@@ -51,7 +56,9 @@ class IpoptConfig(SolverConfig):
     warm_start: bool = True
     threads: int = 1
     print_level: int = 0
-    graph: str = "mx"  # factor-graph NLP: "mx" (vector nodes, fast build) or "sx"
+    # factor-graph NLP: "kernels" (derivatives assembled per term: fast build and
+    # Hessian), or "mx" / "sx" (CasADi's AD of the whole graph, vector or scalar nodes)
+    graph: Literal["kernels", "mx", "sx"] = "kernels"
 
 
 def _status(stats: dict) -> SolveStatus:
@@ -162,8 +169,14 @@ class IpoptBackend(QPBackendBase):
         solver = self._nlp_cache.get(sym.key)
         built = solver is None
         if built:
-            x, p, f = symbolic.objective(nlp, graph=getattr(cfg, "graph", "mx"))
-            solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, _opts(cfg, warm=False))
+            graph = getattr(cfg, "graph", "kernels")
+            opts = _opts(cfg, warm=False)
+            if graph == "kernels":
+                x, p, f, grad_f, hess_lag = symbolic.functions(nlp)
+                opts.update(grad_f=grad_f, hess_lag=hess_lag)
+            else:
+                x, p, f = symbolic.objective(nlp, graph=graph)
+            solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, opts)
             if len(self._nlp_cache) > 32:
                 self._nlp_cache.clear()
             self._nlp_cache[sym.key] = solver

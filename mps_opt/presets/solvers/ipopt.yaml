@@ -8,4 +8,4 @@ hessian_approximation: exact
 warm_start: true
 threads: 1
 print_level: 0
-graph: mx                   # factor-graph NLP: vector MX nodes (builds in ms); sx: scalar nodes (tens of s to build at 50 agents)
+graph: kernels              # factor-graph NLP: derivatives assembled per term (fast build and Hessian); mx / sx: CasADi's AD of the whole graph
