@@ -203,8 +203,22 @@ def _edge_gathers(slot, ei, et, nv):
     return np.stack([slot[ei] * nv + 4 * et, slot[ei] * nv + 4 * et + 1])
 
 
+def _compiled(fn, flags: tuple):
+    """``fn`` compiled to C through CasADi's JIT with the system C compiler (``flags``,
+    e.g. ("-O1",)), or ``fn`` itself when compiling fails (no compiler): the same
+    arithmetic either way, only the evaluation speed differs."""
+    import casadi as ca
+
+    try:
+        return ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()),
+                           {"jit": True, "compiler": "shell", "jit_cleanup": True,
+                            "jit_options": {"flags": list(flags), "verbose": False}})
+    except RuntimeError:
+        return fn
+
+
 @functools.lru_cache(maxsize=16)
-def _kernels(tau: float, P: int, smooth: bool = True):
+def _kernels(tau: float, P: int, smooth: bool = True, jit: tuple | None = None):
     """Per-term SX functions, mapped over the terms by :func:`functions`:
     pair (delta [2] = position of j minus i, data [24]) and edge (position [2],
     data [2P + 4]), each as value ``v^2``, (value, gradient [2]) and the upper triangle
@@ -220,9 +234,11 @@ def _kernels(tau: float, P: int, smooth: bool = True):
         cols = _pair_fields(z[0], z[1], d) if name == "pair" else _edge_fields(z[0], z[1], d, P)
         v2 = _smax(cols, tau, smooth) ** 2
         h = ca.hessian(v2, z)[0]
-        out[name] = (ca.Function(f"{name}_f", [z, d], [v2]),
-                     ca.Function(f"{name}_g", [z, d], [v2, ca.gradient(v2, z)]),
-                     ca.Function(f"{name}_h", [z, d], [ca.vertcat(h[0, 0], h[0, 1], h[1, 1])]))
+        hu = (h[0, 0], h[0, 1], h[1, 1])
+        fns = (ca.Function(f"{name}_f", [z, d], [v2]),
+               ca.Function(f"{name}_g", [z, d], [v2, ca.gradient(v2, z)]),
+               ca.Function(f"{name}_h", [z, d], [ca.vertcat(*hu)]))
+        out[name] = tuple(_compiled(fn, jit) for fn in fns) if jit is not None else fns
     return out
 
 
@@ -236,7 +252,7 @@ def _dm(A):
                  A.data)
 
 
-def functions(nlp: TrajectoryNLP):
+def functions(nlp: TrajectoryNLP, jit: tuple | None = None):
     """(x, p, f, grad_f, hess_lag) for ``nlpsol``: the objective of :func:`objective`
     with its gradient and the upper triangle of its Hessian assembled from per-term
     kernels (:func:`_kernels`) instead of CasADi's AD of the whole graph (that built
@@ -246,7 +262,9 @@ def functions(nlp: TrajectoryNLP):
     The smoothing Hessian is the constant ``2 J'WJ`` per agent; each pair adds
     ``w_C [[h, -h], [-h, h]]`` on (x, y) of agents i and j at step t, each edge
     agent-step ``w_O h``; sparse constant matrices scatter the per-term values into the
-    gradient and the Hessian's nonzeros."""
+    gradient and the Hessian's nonzeros. ``jit``: C compiler flags to compile the
+    kernels with (once per process and (tau, P)), None to evaluate them in CasADi's
+    virtual machine."""
     import casadi as ca
     import scipy.sparse as sps
 
@@ -277,7 +295,7 @@ def functions(nlp: TrajectoryNLP):
     rows, cols, vals = [H0.row[up]], [H0.col[up]], [H0.data[up]]
     lam_f = ca.MX.sym("lam_f")
     hparts = []
-    k = _kernels(float(nlp.smooth_max_temperature), int(P))
+    k = _kernels(float(nlp.smooth_max_temperature), int(P), True, jit)
     if Q:
         gi, gj = _pair_gathers(slot, pairs, nv)
         delta = ca.reshape(x[gj.T.reshape(-1).tolist()] - x[gi.T.reshape(-1).tolist()], 2, Q)

@@ -117,11 +117,12 @@ class NLP:
                     "status": res.status.value, **{k2: v for k2, v in res.extras.items()
                                                    if isinstance(v, (int, float))}}
             if usable:  # never worse than the warm start on the exact energies
-                sub = _sub(batch, k, j)
-                e0 = sum(scorer.energies(X0[None, None], sub, history.scenario)[0].values())
-                e1 = sum(scorer.energies(X[None, None], sub, history.scenario)[0].values())
+                # warm start and solution scored as two candidates of one batch (one
+                # scorer call; candidates are scored independently)
+                e0, e1 = sum(scorer.energies(np.stack([X0, X])[None], _sub(batch, k, j),
+                                             history.scenario)[0].values())[0]
                 usable = bool(e1 <= e0)
-                info.update(energy_start=float(np.sum(e0)), energy=float(np.sum(e1)))
+                info.update(energy_start=float(e0), energy=float(e1))
             info["fallback"] = not usable
             return (X if usable else X0), res.status, res.iterations, info
 
@@ -129,8 +130,10 @@ class NLP:
 
 
 def _sub(batch, k, j):
+    """The batch restricted to rollout k and candidate j, twice (J = 2)."""
     import dataclasses
 
-    return dataclasses.replace(_one(batch, k), anchors=batch.anchors[k:k + 1, j:j + 1],
-                               goals=batch.goals[k:k + 1, j:j + 1],
-                               usable=batch.usable[k:k + 1, j:j + 1])
+    jj = [j, j]
+    return dataclasses.replace(_one(batch, k), anchors=batch.anchors[k:k + 1, jj],
+                               goals=batch.goals[k:k + 1, jj],
+                               usable=batch.usable[k:k + 1, jj])

@@ -6,10 +6,11 @@ anchors, goals, current state, headings, road-edge points, ...) and cached; re-s
 only pass new parameter values and bounds. QPs are built in SX (scalar nodes: fastest
 evaluation). The factor-graph NLP (``graph: kernels``, the default) hands IPOPT its
 gradient and Hessian assembled from per-term SX kernels mapped over the pairs and edge
-points (:func:`mps_opt.factors.symbolic.functions`): on the 50-agent scene that built in
-~0.3 s and evaluated the Hessian in ~15 ms, against ~1.1 s and ~80 ms for CasADi's AD of
-the vector-MX graph (``graph: mx``; ``graph: sx``, the scalar expansion, took ~20 s to
-build). The pair and edge index lists are part of the structure (they fix the Hessian's
+points (:func:`mps_opt.factors.symbolic.functions`): on the 50-agent scene (~7000 pairs, 15k
+variables) that built in ~0.4 s CPU and evaluated the Hessian in ~13 ms with the kernels
+compiled (``jit``; ~45 ms in CasADi's virtual machine), against ~1.1 s and ~80 ms for
+CasADi's AD of the vector-MX graph (``graph: mx``; ``graph: sx``, the scalar expansion,
+took ~20 s to build). The pair and edge index lists are part of the structure (they fix the Hessian's
 sparsity), so a solver is reused only for a repeated structure. ``mumps_pivot_order`` 5
 (METIS) is the default: it was 1.5-3x faster than the default ordering on these banded
 problems (the pip CasADi ships MUMPS only, no HSL).
@@ -59,6 +60,11 @@ class IpoptConfig(SolverConfig):
     # factor-graph NLP: "kernels" (derivatives assembled per term: fast build and
     # Hessian), or "mx" / "sx" (CasADi's AD of the whole graph, vector or scalar nodes)
     graph: Literal["kernels", "mx", "sx"] = "kernels"
+    # graph "kernels": compile the per-term kernels to C (system compiler, ~1.5 s once
+    # per process; the same results as CasADi's virtual machine, which evaluates them
+    # when compiling fails)
+    jit: bool = True
+    jit_flags: str = "-O1"
 
 
 def _status(stats: dict) -> SolveStatus:
@@ -170,9 +176,12 @@ class IpoptBackend(QPBackendBase):
         built = solver is None
         if built:
             graph = getattr(cfg, "graph", "kernels")
-            opts = _opts(cfg, warm=False)
+            # lam_p (the multipliers of the parameters) is not used; computing it costs
+            # an AD pass over the objective graph at every build
+            opts = {**_opts(cfg, warm=False), "calc_lam_p": False}
             if graph == "kernels":
-                x, p, f, grad_f, hess_lag = symbolic.functions(nlp)
+                jit = tuple(cfg.jit_flags.split()) if getattr(cfg, "jit", False) else None
+                x, p, f, grad_f, hess_lag = symbolic.functions(nlp, jit=jit)
                 opts.update(grad_f=grad_f, hess_lag=hess_lag)
             else:
                 x, p, f = symbolic.objective(nlp, graph=graph)
