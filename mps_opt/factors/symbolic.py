@@ -213,7 +213,7 @@ def _compiled(fn, flags: tuple):
         return ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()),
                            {"jit": True, "compiler": "shell", "jit_cleanup": True,
                             "jit_options": {"flags": list(flags), "verbose": False}})
-    except RuntimeError:
+    except (RuntimeError, OSError):
         return fn
 
 

@@ -179,13 +179,17 @@ class IpoptBackend(QPBackendBase):
             # lam_p (the multipliers of the parameters) is not used; computing it costs
             # an AD pass over the objective graph at every build
             opts = {**_opts(cfg, warm=False), "calc_lam_p": False}
-            if graph == "kernels":
-                jit = tuple(cfg.jit_flags.split()) if getattr(cfg, "jit", False) else None
-                x, p, f, grad_f, hess_lag = symbolic.functions(nlp, jit=jit)
-                opts.update(grad_f=grad_f, hess_lag=hess_lag)
-            else:
-                x, p, f = symbolic.objective(nlp, graph=graph)
-            solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, opts)
+            try:
+                if graph == "kernels":
+                    jit = tuple(cfg.jit_flags.split()) if getattr(cfg, "jit", False) else None
+                    x, p, f, grad_f, hess_lag = symbolic.functions(nlp, jit=jit)
+                    opts.update(grad_f=grad_f, hess_lag=hess_lag)
+                else:
+                    x, p, f = symbolic.objective(nlp, graph=graph)
+                solver = ca.nlpsol("mps", "ipopt", {"x": x, "p": p, "f": f}, opts)
+            except RuntimeError as e:  # CasADi refused the problem: a status, not a crash
+                return SolveResult(init, SolveStatus.NUMERICAL_ERROR, 0,
+                                   time.perf_counter() - t0, "ipopt", extras={"error": str(e)})
             if len(self._nlp_cache) > 32:
                 self._nlp_cache.clear()
             self._nlp_cache[sym.key] = solver

@@ -85,3 +85,26 @@ def test_solver_is_built_once_per_structure_and_reused():
     fewer = dataclasses.replace(nlp, pairs=nlp.pairs[::2])
     assert be.solve(fewer).extras["build_seconds"] > 0
     assert len(be._nlp_cache) == 2
+
+
+def test_kernels_fall_back_to_the_virtual_machine_when_compiling_fails():
+    nlp = _nlp()
+    sym = symbolic.prepare(nlp)
+    xt = sym.x0 + 0.2
+    flags = ("--no-such-compiler-flag",)  # the compiler refuses it
+    fn = symbolic._kernels(nlp.smooth_max_temperature, nlp.edge_points.shape[2])["pair"][0]
+    assert symbolic._compiled(fn, flags) is fn
+    vm = symbolic.functions(nlp, jit=None)
+    bad = symbolic.functions(nlp, jit=flags)
+    for a, b in zip(vm[3](xt, sym.data), bad[3](xt, sym.data)):
+        np.testing.assert_array_equal(np.array(a.full()), np.array(b.full()))
+
+
+def test_a_solver_build_failure_is_a_status(monkeypatch):
+    def refuse(*a, **k):
+        raise RuntimeError("refused")
+
+    monkeypatch.setattr(symbolic, "functions", refuse)
+    res = IpoptBackend().solve(_nlp())
+    assert res.status.value == "numerical_error" and "refused" in res.extras["error"]
+    np.testing.assert_array_equal(res.solution, _nlp().initial)
