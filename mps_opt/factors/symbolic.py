@@ -207,12 +207,19 @@ def _compiled(fn, flags: tuple):
     """``fn`` compiled to C through CasADi's JIT with the system C compiler (``flags``,
     e.g. ("-O1",)), or ``fn`` itself when compiling fails (no compiler): the same
     arithmetic either way, only the evaluation speed differs."""
+    import os
+    import tempfile
+
     import casadi as ca
 
+    # the compiler's temporary files go to the temp directory, not the caller's working
+    # directory (a read-only or shared one must not matter)
+    where = os.path.join(tempfile.gettempdir(), "")
     try:
         return ca.Function(fn.name(), fn.sx_in(), fn.call(fn.sx_in()),
                            {"jit": True, "compiler": "shell", "jit_cleanup": True,
-                            "jit_options": {"flags": list(flags), "verbose": False}})
+                            "jit_options": {"flags": list(flags), "verbose": False,
+                                            "directory": where}})
     except (RuntimeError, OSError):
         return fn
 
