@@ -101,50 +101,57 @@ _TYPE_NAMES = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIA
 
 
 def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: SceneHistory,
-                      scenario) -> dict[str, np.ndarray]:
-    """Constraint data of every candidate trajectory [K, J, N, ...] (frame coordinates).
+                      scenario, rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Constraint data of every candidate trajectory [K, J, N, ...] (frame coordinates),
+    or with ``rows`` (indices into the flat [K * J * N] trajectories) of those only,
+    [len(rows), ...].
 
     speed_max, accel_max [K, J, N]; road_normal, road_point [K, J, N, F, 2];
     road_on [K, J, N, F]; road_clearance [K, J, N].
     """
     K, J, N, F = batch.shape
+    shape = (K, J, N) if rows is None else (len(rows),)
+    rows = np.arange(K * J * N) if rows is None else np.asarray(rows)
+    k, j, n = np.unravel_index(rows, (K, J, N))
     types = np.asarray(history.agent_type)
     if cfg.limits.enabled:
         vmax = cfg.limits.speed.per_agent(types)
         amax = cfg.limits.acceleration.per_agent(types)
     else:
         vmax = amax = np.full(N, np.inf)
-    out = {"speed_max": np.broadcast_to(vmax, (K, J, N)),
-           "accel_max": np.broadcast_to(amax, (K, J, N))}
-    normal = np.zeros((K, J, N, F, 2))
-    point = np.zeros((K, J, N, F, 2))
-    on = np.zeros((K, J, N, F), bool)
-    clearance = np.zeros((K, J, N))
+    U = len(rows)
+    out = {"speed_max": vmax[n], "accel_max": amax[n]}
+    normal = np.zeros((U, F, 2))
+    point = np.zeros((U, F, 2))
+    on = np.zeros((U, F), bool)
+    clearance = np.zeros(U)
     rc = cfg.road_edge
     kept = np.isin(types, [int(_TYPE_NAMES[t]) for t in rc.agent_types if t in _TYPE_NAMES])
-    if rc.enabled and kept.any() and len(scenario.road_map.road_edges):
+    sel = np.flatnonzero(kept[n])
+    if rc.enabled and len(sel) and len(scenario.road_map.road_edges):
         grid = road_edge_grid(scenario.road_map, rc.grid_cell, rc.radius)
-        n_sel = np.flatnonzero(kept)
-        a = batch.anchors[:, :, n_sel].astype(np.float64) + batch.origin
+        ks, ns = k[sel], n[sel]
+        a = batch.anchors[ks, j[sel], ns].astype(np.float64) + batch.origin  # [S, F, 2]
         nrm, cp, _, found = grid.half_planes(a)
-        p0 = batch.current[:, n_sel, :2] + batch.origin  # [K, n, 2]
         # on the road now by the nearest edge at any distance (the grid only looks within
-        # the radius; an agent off the road now is never pulled onto it)
+        # the radius; an agent off the road now is never pulled onto it), per (k, n)
+        kn, first, back = np.unique(ks * N + ns, return_index=True, return_inverse=True)
+        p0 = batch.current[ks[first], ns[first], :2] + batch.origin  # [P, 2]
         _, _, clear0, _ = grid.exact_half_planes(p0)
         on_road_now = clear0 >= 0
         found0 = np.abs(clear0) <= rc.radius
-        want = np.minimum(rc.margin + 0.5 * batch.width[n_sel], np.maximum(clear0, 0.0))
-        want = np.where(found0, want, rc.margin + 0.5 * batch.width[n_sel])
-        ok = (on_road_now & batch.present[:, n_sel])[:, None, :, None]
+        half = rc.margin + 0.5 * batch.width[ns[first]]
+        want = np.where(found0, np.minimum(half, np.maximum(clear0, 0.0)), half)[back]
+        ok = (on_road_now & batch.present[ks[first], ns[first]])[back][:, None]
         # a half-plane that excludes the agent's current position (the anchor's nearest
         # edge is another one than the agent's) would force a jump: left out
-        start_ok = ((p0[:, None, :, None, :] - cp) * nrm).sum(-1) >= want[:, None, :, None]
-        normal[:, :, n_sel] = nrm
-        point[:, :, n_sel] = cp - batch.origin
-        on[:, :, n_sel] = found & ok & start_ok
-        clearance[:, :, n_sel] = want[:, None, :]
+        start_ok = ((p0[back][:, None, :] - cp) * nrm).sum(-1) >= want[:, None]
+        normal[sel] = nrm
+        point[sel] = cp - batch.origin
+        on[sel] = found & ok & start_ok
+        clearance[sel] = want
     out.update(road_normal=normal, road_point=point, road_on=on, road_clearance=clearance)
-    return out
+    return {key: v.reshape(shape + v.shape[1:]) for key, v in out.items()}
 
 
 def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
@@ -158,7 +165,6 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     first replan the rollouts share their current state too), so each distinct one is
     screened and solved once and its answer shared."""
     K, J, N, F = batch.shape
-    lim = trajectory_limits(cfg, batch, history, history.scenario)
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
     flat = lambda a, tail: np.ascontiguousarray(np.broadcast_to(a, (K, J, N) + tail)  # noqa: E731
                                                 ).reshape((-1,) + tail)
@@ -170,12 +176,7 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     rep, inverse = distinct_rows(np.concatenate([agent[:, None], c, anchors.reshape(-1, 2 * F),
                                                  goals], 1))
     mult = np.bincount(inverse, minlength=len(rep))  # trajectories per distinct QP
-    args = dict(speed_max=flat(lim["speed_max"], ())[rep],
-                accel_max=flat(lim["accel_max"], ())[rep],
-                road_normal=flat(lim["road_normal"], (F, 2))[rep],
-                road_point=flat(lim["road_point"], (F, 2))[rep],
-                road_on=flat(lim["road_on"], (F,))[rep],
-                road_clearance=flat(lim["road_clearance"], ())[rep])
+    args = trajectory_limits(cfg, batch, history, history.scenario, rows=rep)
     X0 = smoothed.reshape(-1, F, 4).astype(np.float64)[rep]
     c, present = c[rep], present[rep]
     v = None

@@ -203,3 +203,17 @@ def test_each_distinct_trajectory_qp_is_solved_once():
                         for n in np.flatnonzero(need))
     assert nqp == sum(per_candidate) and per_candidate[0] > 0  # trajectories, duplicates too
     assert sum(seen) == len(distinct) <= nqp - per_candidate[1]  # none solved twice
+
+
+def test_limits_of_some_rows_equal_those_of_the_whole_batch():
+    from formulations.bench_core_opt import smoothed_scene
+
+    hist, _, batch, _ = smoothed_scene(2, 5, F=40)
+    cfg = ConstrainedQPConfig()
+    full = trajectory_limits(cfg, batch, hist, hist.scenario)
+    K, J, N, F = batch.shape
+    rows = np.random.default_rng(0).choice(K * J * N, 200, replace=False)
+    sub = trajectory_limits(cfg, batch, hist, hist.scenario, rows=rows)
+    assert full["road_on"].any()  # road half-planes apply on the real scene
+    for key, v in full.items():
+        np.testing.assert_array_equal(sub[key], v.reshape((K * J * N,) + v.shape[3:])[rows])
