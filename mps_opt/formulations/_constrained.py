@@ -82,6 +82,15 @@ def constraint_pattern(horizon: int, sides: int):
     return pattern, perm, vals, road_entries, a
 
 
+@functools.lru_cache(maxsize=16)
+def _road_places(horizon: int, sides: int) -> np.ndarray:
+    """[F, 2] the CSC data positions of the (n_x, n_y) entries of each road row."""
+    _, perm, _, road_entries, _ = constraint_pattern(horizon, sides)
+    where = np.empty_like(perm)
+    where[perm] = np.arange(len(perm))  # COO entry -> its CSC position
+    return where[road_entries]
+
+
 def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np.ndarray,
                              weights: SmoothingWeights, speed_max: np.ndarray,
                              accel_max: np.ndarray, road_normal: np.ndarray,
@@ -103,10 +112,12 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
     pattern, perm, const, road_entries, a = constraint_pattern(F, sides)
     S = sides
     cosf = np.cos(np.pi / S)
-    vals = np.broadcast_to(const, (B, const.size)).copy()
-    vals[:, road_entries[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
-    vals[:, road_entries[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
-    A_values = np.ascontiguousarray(vals[:, perm])
+    # the per-item values in A's CSC order at once: the constant entries, then the road
+    # normals at their CSC places
+    A_values = np.broadcast_to(pattern.data, (B, pattern.nnz)).copy()
+    road_csc = _road_places(F, sides)
+    A_values[:, road_csc[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
+    A_values[:, road_csc[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
     v0 = current[:, 2:]
     speed0 = np.hypot(v0[:, 0], v0[:, 1])
     tt = np.arange(1, F + 1)
