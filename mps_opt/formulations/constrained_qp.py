@@ -15,8 +15,14 @@ the row families (speed / acceleration / road edge) of the most common violated 
 (mostly acceleration only: 640 of 1360 rows); where a dropped family binds at that
 optimum the QP is solved again with every row (exact, see ``_solve_screened``). A failed
 QP keeps the unconstrained optimum (the two_step answer for that trajectory) and counts as
-a fallback; its status is reported. ``solver: batched_ipm`` solves every QP of the call
-in one batched interior point (same answers, about clarabel's speed on this machine).
+a fallback; its status is reported.
+
+A trajectory's QP depends only on its agent, current state, anchors and goal, and joint
+candidates repeat an agent's future often (the bundled scene: about a third of the
+trajectories of a rollout are distinct), so each distinct QP is screened and solved once.
+The default backend, ``active_set`` (a compiled dual active set, every answer verified
+on the KKT conditions), pays only for the rows that bind; ``batched_ipm`` (a compiled
+interior point), ``piqp`` and ``clarabel`` give the same optima.
 """
 
 from __future__ import annotations
