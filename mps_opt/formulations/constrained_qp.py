@@ -164,8 +164,10 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
                       history: SceneHistory, smoothed: np.ndarray):
     """(states [K, J, N, F, 4] frame, status Counter, fallbacks, iterations, qp count).
 
-    Status counts, fallbacks and the qp count are per trajectory, except the backends'
-    re-solves (``"<status>-><fallback>"``), which are per distinct QP. A trajectory's QP is
+    Status counts, fallbacks (trajectories left at the unconstrained optimum because their
+    QP failed) and the qp count are per trajectory, except the backends' re-solves
+    (``"<status>-><fallback>"`` counts: QPs a backend handed to its own fallback), which
+    are per distinct QP. A trajectory's QP is
     a function of its agent, current state, anchors and goal only, and candidates repeat an agent's future often (one
     rollout of the bundled scene: about 1,000 distinct (agent, anchors) of 3,000; at the
     first replan the rollouts share their current state too), so each distinct one is
@@ -207,7 +209,9 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
         w = mult[idx]
-        fallbacks = int(w[~good].sum()) + sum(resolved.values())
+        # a fallback is a trajectory left without its QP's answer; the solves a backend
+        # handed to its own fallback (and that one finished) are statuses, not fallbacks
+        fallbacks = int(w[~good].sum())
         for s_, k_ in zip(st, w):
             counts[SolveStatus(s_).value] += int(k_)
         counts.update(resolved)  # solves the backend handed to its own fallback

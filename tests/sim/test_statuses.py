@@ -66,7 +66,12 @@ def test_batched_ipm_unfinished_solves_are_counted_even_when_clarabel_finishes_t
                   overrides={"solver.max_iter": 1})
     counts = run["status_counts"]
     assert counts.get("max_iterations->clarabel", 0) > 0, counts
-    assert run["fallbacks"] >= counts["max_iterations->clarabel"]
+    # a fallback is a trajectory left without its QP's answer (clarabel's own failures,
+    # e.g. infeasible QPs), not a QP that clarabel re-solved
+    failed = sum(v for k, v in counts.items()
+                 if "->" not in k and k not in ("optimal", "optimal_inaccurate", "skipped"))
+    assert run["fallbacks"] == failed < counts["max_iterations->clarabel"], (run["fallbacks"],
+                                                                             counts)
     assert run["policies"]["solver.on_max_iterations"] == "fallback"
     use, _ = _run(tmp_path, "ipm-use", formulation="constrained_qp", solver="batched_ipm",
                   overrides={"solver.max_iter": 1, "solver.on_max_iterations": "use"})
