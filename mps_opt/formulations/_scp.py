@@ -24,7 +24,9 @@ Iteration k: linearize at X^k with headings and SAT axes held: each pair within 
 half-plane row ``n . c + s >= n . e + h(n) + need``, slacks ``s >= 0`` cost
 ``penalty * s``; positions stay within the trust box ``|p - p^k|_inf <= radius``. The QP
 (smoothing Hessian of each involved agent, block diagonal) is solved by the configured
-backend. The step is accepted when the true merit decreases by at least ``accept_ratio``
+backend, per connected component; where the backend offers sessions (OSQP), a component
+with the agents and sparsity pattern of the previous round's is solved by updating that
+round's solver object (warm started), not by a new set-up. The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
 at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` (TIME_LIMIT). The result
@@ -113,6 +115,7 @@ class SCPOutcome:
     violation_start: float
     violation: float
     seconds: float
+    reused: int = 0  # QPs solved by updating the previous round's solver (no new set-up)
 
 
 def _headings(X, scene, min_speed):
@@ -385,9 +388,10 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     s = settings
     X = np.array(X0, dtype=np.float64)
     fixed = scene.heading is not None
-    iters = accepted = 0
+    iters = accepted = reused = 0
     status = SolveStatus.OPTIMAL
     f0 = v0 = None
+    solvers = _Solvers(backend, qp_options or {})
     for _round in range(1 if fixed else max(1, s.heading_rounds)):
         sc = scene if fixed else dataclasses.replace(
             scene, heading=heading_from_velocity(X[..., 2:], scene.heading0, scene.min_speed))
@@ -397,11 +401,12 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             f0, v0 = f_r, v_r
         if _round > 0 and v_r <= 1e-3:
             break  # the refreshed headings expose no violation
-        X, status, it, acc, f, v = _rounds(X, sc, weights, s, backend, qp_options or {},
-                                           s.max_iterations - iters,
-                                           s.time_limit - (time.perf_counter() - t_start))
+        X, status, it, acc, f, v, re = _rounds(X, sc, weights, s, solvers,
+                                               s.max_iterations - iters,
+                                               s.time_limit - (time.perf_counter() - t_start))
         iters += it
         accepted += acc
+        reused += re
         if acc == 0 or iters >= s.max_iterations or status == SolveStatus.TIME_LIMIT:
             break
     if not fixed:  # report the merit with the headings the result will be given
@@ -411,34 +416,64 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
         f, v = merit(X, sc, weights, s)
     if accepted == 0 and not status.ok:
         X = np.array(X0, dtype=np.float64)  # the two_step result
-    return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start)
+    return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start,
+                      reused)
 
 
 _POOLS: dict = {}
 
 
-def _solve_all(backend, qps, qp_options, threads: int):
-    """backend.solve of every QP (a thread pool of ``threads`` when > 1)."""
+class _Solvers:
+    """The QP solvers of one candidate's rounds: where the backend offers sessions
+    (``session(**options)``, e.g. OSQP: a solver object kept and updated while the QP's
+    sparsity pattern stays), one session per component, keyed by its agents and kept
+    from one round to the next (a rejected step keeps the linearization point and only
+    shrinks the trust box; between accepted steps most components keep their agents and
+    rows); else ``backend.solve`` per QP. Looked up on the backend's class: a wrapper
+    that forwards attributes to an inner backend (``faulty``) must not be bypassed."""
+
+    def __init__(self, backend, qp_options: dict):
+        self.backend, self.qp_options = backend, qp_options
+        self._session = getattr(type(backend), "session", None)
+        self._by_agents: dict = {}
+
+    def round(self, comps: list[np.ndarray]) -> list:
+        """The solve function of each component of a round (sessions of the previous
+        round's components with the same agents carried over, the others dropped)."""
+        if self._session is None:
+            return [lambda qp: self.backend.solve(qp, **self.qp_options)] * len(comps)
+        keep = {}
+        for agents in comps:
+            key = agents.tobytes()
+            old = self._by_agents.get(key)
+            keep[key] = old if old is not None else self.backend.session(**self.qp_options)
+        self._by_agents = keep
+        return [keep[a.tobytes()].solve for a in comps]
+
+
+def _solve_all(solvers: list, qps, threads: int):
+    """solvers[c](qps[c]) for every component (a thread pool of ``threads`` when > 1;
+    each solver serves one component, so none is shared between threads)."""
     if threads <= 1 or len(qps) <= 1:
-        return [backend.solve(qp, **qp_options) for qp in qps]
+        return [f(qp) for f, qp in zip(solvers, qps)]
     from concurrent.futures import ThreadPoolExecutor
 
     pool = _POOLS.get(threads)
     if pool is None:
         pool = _POOLS[threads] = ThreadPoolExecutor(threads)
-    return list(pool.map(lambda qp: backend.solve(qp, **qp_options), qps))
+    return list(pool.map(lambda fq: fq[0](fq[1]), zip(solvers, qps)))
 
 
-def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iterations: int,
+def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations: int,
             time_limit: float):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
-    QPs, accepted steps, merit, violation)."""
+    QPs, accepted steps, merit, violation, QPs solved by an updated solver)."""
     t_start = time.perf_counter()
     F = X.shape[1]
     q_smooth = smoothing_linear_terms(scene, weights)
     f, v = merit(X, scene, weights, s)
     radius = s.trust_radius
-    iters = accepted = failures = 0
+    iters = accepted = failures = reused = 0
     status = SolveStatus.OPTIMAL
     while True:
         if iters >= max_iterations:
@@ -460,7 +495,8 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
                for c, agents in enumerate(comps)]
         # the components are independent QPs: solved concurrently (the backends release
         # the GIL), read in order with the same stop-at-the-first-failure rule
-        results = _solve_all(backend, qps, qp_options, s.qp_threads)
+        results = _solve_all(solvers.round(comps), qps, s.qp_threads)
+        reused += sum(bool(r.extras.get("reused")) for r in results)
         for agents, qp, res in zip(comps, qps, results):
             x = np.asarray(res.solution).reshape(-1)
             if not res.status.ok or not np.isfinite(x).all():
@@ -507,4 +543,4 @@ def _rounds(X, scene, weights, s: SCPSettings, backend, qp_options, max_iteratio
         if radius < s.trust_min:
             status = SolveStatus.OPTIMAL_INACCURATE
             break
-    return X, status, iters, accepted, f, v
+    return X, status, iters, accepted, f, v, reused

@@ -79,6 +79,7 @@ class SCP:
                     "merit_start": out.merit_start, "merit": out.merit,
                     "violation_start": out.violation_start, "violation": out.violation,
                     "seconds": out.seconds, "status": out.status.value,
+                    "reused": out.reused,
                     "fallback": out.accepted == 0 and not out.status.ok}
             return out.states, out.status, out.iterations, info
 

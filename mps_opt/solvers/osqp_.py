@@ -8,6 +8,12 @@ two runs of the same problem can take different iterations). Polishing is switch
 for problems without constraints (there is no active set to polish, and OSQP prints a
 message for each such solve). OSQP releases the GIL while solving, so ``threads`` > 1
 splits the batch over a thread pool with one solver object per thread.
+
+:meth:`OsqpBackend.session` keeps one solver object across calls for a sequence of
+related QPs (the rounds of an SCP): a QP with the sparsity pattern of the previous one is
+an ``update`` of the vectors and matrix values, warm started from the given initial x
+and the previous duals, instead of a new set-up (no new symbolic factorization, and the
+adapted rho and the duals carry over).
 """
 
 from __future__ import annotations
@@ -83,6 +89,36 @@ class _OsqpItemSolver:
         self._osqp = osqp
         self._solver = None
         self._m = qp.num_constraints
+        self._pending_A = self._pending_P = None  # values of a retargeted QP (see retarget)
+        self._P_from, self._P_upper = qp.P, self._P
+
+    def same_pattern(self, qp: QuadraticProgram) -> bool:
+        """Whether ``qp`` (unbatched, sparse P and A) has the sparsity pattern this solver
+        was set up with: then it can be solved by an update of the values."""
+        if qp.P.shape != self._P.shape or qp.A.shape != self._A.shape:
+            return False
+        if not (np.array_equal(qp.A.indptr, self._A.indptr)
+                and np.array_equal(qp.A.indices, self._A.indices)):
+            return False
+        U = self._upper(qp.P)
+        return np.array_equal(U.indptr, self._P.indptr) and np.array_equal(U.indices, self._P.indices)
+
+    def _upper(self, P):
+        # the SCP Hessians are shared (cached) objects: their upper triangle is formed
+        # once, not per round
+        if P is not self._P_from:
+            self._P_from, self._P_upper = P, upper_triangle(P)
+        return self._P_upper
+
+    def retarget(self, qp: QuadraticProgram) -> None:
+        """Make the next ``solve_item`` solve ``qp`` (same pattern, see same_pattern):
+        its matrix values are sent with the next update where they differ from the
+        current ones."""
+        U = self._upper(qp.P)
+        self._pending_P = None if np.array_equal(U.data, self._P.data) else U.data
+        self._pending_A = None if np.array_equal(qp.A.data, self._A.data) else qp.A.data
+        self._P = U if self._pending_P is not None else self._P
+        self._A = qp.A if self._pending_A is not None else self._A
 
     def solve_item(self, q, l, u, A_values, P_values, x0):
         if self._solver is None:
@@ -98,11 +134,16 @@ class _OsqpItemSolver:
             kw = dict(q=q)
             if self._m:
                 kw.update(l=l, u=u)
+            if A_values is None:
+                A_values = self._pending_A
+            if P_values is None:
+                P_values = self._pending_P
             if A_values is not None:
                 kw["Ax"] = np.asarray(A_values, float)
             if P_values is not None:
                 kw["Px"] = np.asarray(P_values, float)
             self._solver.update(**kw)
+        self._pending_A = self._pending_P = None
         if x0 is not None:
             self._solver.warm_start(x=x0)
         res = self._solver.solve(raise_error=False)
@@ -123,3 +164,40 @@ class OsqpBackend(QPBackendBase):
         t0 = time.perf_counter()
         res = solve_qp_batched(qp, lambda: _OsqpItemSolver(qp, cfg), cfg.threads, self.name)
         return res.replace(seconds=time.perf_counter() - t0)
+
+    def session(self, **kw) -> "OsqpSession":
+        """A solver for a sequence of related unbatched QPs (options as for ``solve``):
+        see :class:`OsqpSession`."""
+        return OsqpSession(self.config.with_options(kw))
+
+
+class OsqpSession:
+    """Solves a sequence of unbatched QPs with one OSQP object while their sparsity
+    pattern stays the same (``update`` of q, l, u and the changed matrix values, warm
+    started from ``qp.initial`` and the previous duals); a QP of another pattern gets a
+    new set-up. A failed solve drops the object (its iterates are no warm start). Not
+    shared between threads. ``reused``: the solves that were updates."""
+
+    name = "osqp"
+
+    def __init__(self, cfg: OsqpConfig):
+        self.config = cfg
+        self._item: _OsqpItemSolver | None = None
+        self.reused = 0
+
+    def solve(self, qp: QuadraticProgram) -> SolveResult:
+        t0 = time.perf_counter()
+        if qp.batch_shape:
+            raise ValueError("OsqpSession solves unbatched QPs; got batch shape "
+                             f"{qp.batch_shape}")
+        item = self._item
+        reuse = item is not None and item.same_pattern(qp)
+        if reuse:
+            item.retarget(qp)
+        else:
+            item = _OsqpItemSolver(qp, self.config)
+        res = solve_qp_batched(qp, lambda: item, 1, self.name)
+        self._item = item if res.status.ok else None
+        self.reused += int(reuse)
+        return res.replace(seconds=time.perf_counter() - t0,
+                           extras={**res.extras, "reused": reuse})

@@ -248,3 +248,37 @@ def test_scp_real_scene_leaves_only_logged_overlaps():
     logged = overlapping_now(prepare(hist, props, 0.1), 0)
     assert all((a, b) in logged for a, b in zip(i.tolist(), j.tolist()))
     assert len(i) < _overlaps(two, hist)
+
+
+class _PlainSolves:
+    """The osqp backend seen through ``solve`` only (no sessions): every QP a new set-up."""
+
+    name = "plain_osqp"
+
+    def __init__(self):
+        from mps_opt.solvers.registry import get_backend
+
+        self.inner = get_backend("osqp")
+        self.config = self.inner.config
+        self.problem_classes = self.inner.problem_classes
+
+    def solve(self, problem, **kw):
+        return self.inner.solve(problem, **kw)
+
+
+def test_scp_rounds_reuse_osqp_solvers_with_the_same_quality():
+    sc, hist, props = _collision_scene()
+    form = build_formulation(SCPConfig(temperature=0.0))
+    out = form.refine(hist, props, np.random.default_rng(0))
+    plain = build_formulation(SCPConfig(temperature=0.0))
+    plain.backend = _PlainSolves()
+    ref = plain.refine(hist, props, np.random.default_rng(0))
+    a, b = out.info["candidates"][0], ref.info["candidates"][0]
+    assert a["reused"] > 0 and b["reused"] == 0
+    assert a["status"] == b["status"] == "optimal"
+    assert a["merit"] <= a["merit_start"]
+    # warm starts change OSQP's answers within its tolerance, so the iterates differ: the
+    # merits agree within SCP's own stopping tolerance (a predicted decrease below it stops)
+    tol = form.config.tolerance * (1.0 + abs(b["merit"]))
+    assert abs(a["merit"] - b["merit"]) <= tol
+    assert a["violation"] < 1e-3 and b["violation"] < 1e-3

@@ -1,0 +1,118 @@
+"""OSQP sessions (one solver object updated across a sequence of QPs, as the SCP rounds
+use them): an update of a QP with the previous pattern gives the answer of a fresh
+set-up, another pattern or a failed solve gets a new set-up, and the SCP's solver
+choice never bypasses a wrapper backend."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from mps_opt.problems import QuadraticProgram, SolveStatus
+from mps_opt.solvers.registry import get_backend
+
+pytest.importorskip("osqp")
+
+OPTS = {"eps_abs": 1e-8, "eps_rel": 1e-8, "max_iter": 100000}
+
+
+def _qp(seed=0, n=24, rows=6, radius=0.5, scale=1.0) -> QuadraticProgram:
+    """A trust-region-like QP: tridiagonal P, ``rows`` general rows ``G x >= g`` (some
+    active), then the box ``|x - c| <= radius`` of every variable."""
+    rng = np.random.default_rng(seed)
+    main = scale * (2.0 + rng.random(n))
+    off = -0.5 * np.ones(n - 1)
+    P = sp.diags([off, main, off], [-1, 0, 1], format="csc")
+    G = sp.random(rows, n, density=0.3, random_state=seed, format="csc")
+    G.data[:] = rng.normal(size=G.nnz)
+    A = sp.vstack([G, sp.identity(n)], format="csc")
+    A.sort_indices()
+    c = rng.normal(size=n)
+    g = G @ c - 0.05 * np.abs(rng.normal(size=rows))  # c feasible: every box keeps a point
+    l = np.concatenate([g, c - radius])
+    u = np.concatenate([np.full(rows, np.inf), c + radius])
+    return QuadraticProgram(P=P, q=rng.normal(size=n), A=A, l=l, u=u, initial=c.copy())
+
+
+def _shrunk(qp: QuadraticProgram, factor: float) -> QuadraticProgram:
+    """The same QP with the box around ``initial`` shrunk (a rejected SCP step)."""
+    n, rows = qp.num_variables, qp.num_constraints - qp.num_variables
+    r = factor * (qp.u[rows:] - qp.initial)
+    return dataclasses.replace(qp, l=np.concatenate([qp.l[:rows], qp.initial - r]),
+                               u=np.concatenate([qp.u[:rows], qp.initial + r]))
+
+
+def _fresh(qp):
+    return get_backend("osqp").solve(qp, **OPTS)
+
+
+def _close(a, b):
+    np.testing.assert_allclose(np.asarray(a.solution), np.asarray(b.solution), atol=1e-5)
+
+
+def test_shrunk_box_is_an_update_with_the_fresh_answer():
+    session = get_backend("osqp").session(**OPTS)
+    qp = _qp()
+    first = session.solve(qp)
+    assert first.status == SolveStatus.OPTIMAL and not first.extras["reused"]
+    for factor in (0.5, 0.25):
+        qp = _shrunk(qp, factor)
+        res = session.solve(qp)
+        assert res.extras["reused"] and res.status == SolveStatus.OPTIMAL
+        _close(res, _fresh(qp))
+    assert session.reused == 2
+
+
+def test_new_values_of_the_same_pattern_are_an_update():
+    session = get_backend("osqp").session(**OPTS)
+    session.solve(_qp(seed=0))
+    other = _qp(seed=0, scale=3.0)  # P values differ
+    other = dataclasses.replace(other, q=-other.q, A=other.A.copy())
+    other.A.data[:6] *= -1.5  # A values differ, pattern kept
+    res = session.solve(other)
+    assert res.extras["reused"]
+    _close(res, _fresh(other))
+
+
+def test_another_pattern_is_set_up_anew():
+    session = get_backend("osqp").session(**OPTS)
+    session.solve(_qp(seed=0, rows=6))
+    qp = _qp(seed=0, rows=7)
+    res = session.solve(qp)
+    assert not res.extras["reused"]
+    _close(res, _fresh(qp))
+
+
+def test_a_failed_solve_is_no_warm_start():
+    session = get_backend("osqp").session(**OPTS)
+    qp = _qp()
+    rows = qp.num_constraints - qp.num_variables
+    # a general row that the box cannot meet: primal infeasible
+    bad = dataclasses.replace(qp, l=np.concatenate([qp.l[:rows] + 1e3, qp.l[rows:]]))
+    assert not session.solve(bad).status.ok
+    res = session.solve(qp)
+    assert not res.extras["reused"] and res.status == SolveStatus.OPTIMAL
+    _close(res, _fresh(qp))
+
+
+def test_sessions_refuse_batches():
+    qp = _qp()
+    batch = dataclasses.replace(qp, q=np.stack([qp.q, qp.q]))
+    with pytest.raises(ValueError, match="unbatched"):
+        get_backend("osqp").session().solve(batch)
+
+
+def test_scp_solvers_do_not_bypass_a_wrapper_backend():
+    from mps_opt.formulations._scp import _Solvers
+
+    faulty = get_backend("faulty", inner="osqp", fraction=1.0)
+    qp = _qp()
+    solve, = _Solvers(faulty, {}).round([np.arange(2)])
+    res = solve(qp)  # the injected fault, not osqp's answer
+    assert res.backend == "faulty(osqp)" and not np.isfinite(res.solution).any()
+    solve, = _Solvers(get_backend("osqp"), {}).round([np.arange(2)])
+    res = solve(qp)
+    assert res.status == SolveStatus.OPTIMAL and np.isfinite(res.solution).all()
