@@ -104,9 +104,11 @@ class _OsqpItemSolver:
         return np.array_equal(U.indptr, self._P.indptr) and np.array_equal(U.indices, self._P.indices)
 
     def _upper(self, P):
-        # the SCP Hessians are shared (cached) objects: their upper triangle is formed
-        # once, not per round
-        if P is not self._P_from:
+        # the SCP rounds of a component mostly repeat its Hessian: comparing the arrays
+        # costs less than forming the upper triangle again
+        F = self._P_from
+        if not (P.shape == F.shape and P.nnz == F.nnz and np.array_equal(P.indptr, F.indptr)
+                and np.array_equal(P.indices, F.indices) and np.array_equal(P.data, F.data)):
             self._P_from, self._P_upper = P, upper_triangle(P)
         return self._P_upper
 
