@@ -282,3 +282,24 @@ def test_scp_rounds_reuse_osqp_solvers_with_the_same_quality():
     tol = form.config.tolerance * (1.0 + abs(b["merit"]))
     assert abs(a["merit"] - b["merit"]) <= tol
     assert a["violation"] < 1e-3 and b["violation"] < 1e-3
+
+
+def test_scp_sessions_give_the_same_answers_on_threads():
+    # one session per component, used by one thread at a time: solving the components of
+    # a round concurrently changes nothing
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+    from mps_opt.scene import initial_history
+
+    from solvers.common import REAL
+
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 1)
+    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    one = build_formulation(SCPConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
+    two = build_formulation(SCPConfig(temperature=0.0, qp_threads=2)).refine(
+        hist, props, np.random.default_rng(0))
+    assert one.info["candidates"][0]["reused"] > 0
+    np.testing.assert_array_equal(one.trajectory, two.trajectory)
+    assert one.info["candidates"][0]["merit"] == two.info["candidates"][0]["merit"]
