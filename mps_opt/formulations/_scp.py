@@ -382,7 +382,8 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     velocity direction jumps for slow agents and would make the merit discontinuous);
     after a round they are refreshed from the new velocities and, if that exposes new
     violations, another round runs (``heading_rounds`` at most), within one budget of
-    ``max_iterations`` QPs and ``time_limit`` seconds.
+    ``max_iterations`` QPs and ``time_limit`` seconds. No further round runs when the
+    refresh raises the merit by less than the stopping tolerance of a converged round.
     """
     t_start = time.perf_counter()
     s = settings
@@ -401,6 +402,12 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             f0, v0 = f_r, v_r
         if _round > 0 and v_r <= 1e-3:
             break  # the refreshed headings expose no violation
+        if _round > 0 and status == SolveStatus.OPTIMAL and \
+                f_r - f <= s.tolerance * (1.0 + abs(f)):
+            # the last round stopped as converged (predicted decrease below tolerance) and
+            # the refreshed headings raise the merit by less than that tolerance: another
+            # round mostly solves one QP only to stop again
+            break
         X, status, it, acc, f, v, re = _rounds(X, sc, weights, s, solvers,
                                                s.max_iterations - iters,
                                                s.time_limit - (time.perf_counter() - t_start))

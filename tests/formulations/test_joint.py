@@ -303,3 +303,54 @@ def test_scp_sessions_give_the_same_answers_on_threads():
     assert one.info["candidates"][0]["reused"] > 0
     np.testing.assert_array_equal(one.trajectory, two.trajectory)
     assert one.info["candidates"][0]["merit"] == two.info["candidates"][0]["merit"]
+
+
+
+def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
+    # another heading round runs after a converged one only when the refreshed headings
+    # raise the merit by more than the stopping tolerance; otherwise the refinement ends
+    import mps_opt.formulations._scp as S
+    import mps_opt.formulations.scp as SCP_MOD
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.problems import SolveStatus as St
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+    from mps_opt.scene import initial_history
+
+    from solvers.common import REAL
+
+    per_candidate = []  # per candidate: (merit at the round's start, its end, status, accepted)
+    rounds, candidate = S._rounds, SCP_MOD.scp_candidate
+
+    def spy_rounds(X, scene, weights, s, *a):
+        out = rounds(X, scene, weights, s, *a)
+        per_candidate[-1][0].append((S.merit(X, scene, weights, s)[0], out[4], out[1], out[3]))
+        return out
+
+    def spy_candidate(*a, **k):
+        per_candidate.append(([], None))
+        out = candidate(*a, **k)
+        per_candidate[-1] = (per_candidate[-1][0], out)
+        return out
+
+    monkeypatch.setattr(S, "_rounds", spy_rounds)
+    monkeypatch.setattr(SCP_MOD, "scp_candidate", spy_candidate)
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 1)
+    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    cfg = SCPConfig(temperature=0.0, refine_top=3)
+    build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
+    tol = lambda f: cfg.tolerance * (1.0 + abs(f))  # noqa: E731
+    ended_early = 0
+    assert len(per_candidate) == 3
+    for calls, out in per_candidate:
+        for (_, f_end, status, _), (f_start, *_) in zip(calls, calls[1:]):
+            if status == St.OPTIMAL:
+                assert f_start - f_end > tol(f_end)
+        _, f_end, status, acc = calls[-1]
+        # out.merit: the merit with the headings refreshed at the result
+        if (len(calls) < cfg.heading_rounds and status == St.OPTIMAL and acc > 0
+                and out.violation > 1e-3 and out.iterations < cfg.max_iterations):
+            assert out.merit - f_end <= tol(f_end)
+            ended_early += 1
+    assert ended_early > 0
