@@ -82,13 +82,38 @@ def constraint_pattern(horizon: int, sides: int):
     return pattern, perm, vals, road_entries, a
 
 
-@functools.lru_cache(maxsize=16)
-def _road_places(horizon: int, sides: int) -> np.ndarray:
-    """[F, 2] the CSC data positions of the (n_x, n_y) entries of each road row."""
-    _, perm, _, road_entries, _ = constraint_pattern(horizon, sides)
-    where = np.empty_like(perm)
-    where[perm] = np.arange(len(perm))  # COO entry -> its CSC position
-    return where[road_entries]
+FAMILIES = ("speed", "acceleration", "road_edge")  # row blocks of constraint_pattern, in order
+
+
+def family_rows(horizon: int, sides: int, families) -> np.ndarray:
+    """Row indices of the given families (names of ``FAMILIES``) in the pattern."""
+    F, S = horizon, sides
+    spans = {"speed": (0, F * S), "acceleration": (F * S, 2 * F * S),
+             "road_edge": (2 * F * S, 2 * F * S + F)}
+    rows = [np.arange(*spans[f]) for f in FAMILIES if f in families]
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
+@functools.lru_cache(maxsize=32)
+def _family_pattern(horizon: int, sides: int, families: tuple):
+    """(A pattern [m', 4F] CSC of the rows of ``families``, rows [m'] their indices in the
+    full pattern, road [F, 2] the CSC data positions of the (n_x, n_y) entries of each
+    road row in it, -1 where the road family is left out)."""
+    pattern, perm, _, road_entries, _ = constraint_pattern(horizon, sides)
+    rows = family_rows(horizon, sides, families)
+    # a tracer through the row selection: full CSC position + 1 of each kept entry
+    tracer = pattern.copy()
+    tracer.data = np.arange(1, pattern.nnz + 1, dtype=float)
+    sub = tracer[rows].tocsc()
+    sub.sort_indices()
+    src = sub.data.astype(np.int64) - 1
+    A = sub.copy()
+    A.data = pattern.data[src]
+    where_full = np.empty_like(perm)
+    where_full[perm] = np.arange(len(perm))  # COO entry -> its full CSC position
+    where_sub = np.full(pattern.nnz, -1, np.int64)
+    where_sub[src] = np.arange(len(src))
+    return A, rows, where_sub[where_full[road_entries]]
 
 
 def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np.ndarray,
@@ -96,28 +121,34 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
                              accel_max: np.ndarray, road_normal: np.ndarray,
                              road_point: np.ndarray, road_on: np.ndarray,
                              road_clearance: np.ndarray, sides: int = 8,
-                             initial: np.ndarray | None = None) -> QuadraticProgram:
-    """The constrained smoothing QP of B trajectories.
+                             initial: np.ndarray | None = None,
+                             families=FAMILIES) -> QuadraticProgram:
+    """The constrained smoothing QP of B trajectories, with the rows of ``families``
+    (names of ``FAMILIES``; fewer families: a relaxation, see :func:`family_rows`).
 
     anchors [B, F, 2], goals [B, 2], current [B, 4] (world); speed_max, accel_max [B]
     (m/s, m/s^2; inf = no limit); road_normal, road_point [B, F, 2], road_on [B, F]
     (half-plane applies), road_clearance [B] (r of the module docstring, m);
-    initial [B, F, 4] (world) warm start. Solution: [B, F, 4] world frame.
+    initial [B, F, 4] (world) warm start. Solution: [B, F, 4] world frame. Without the
+    road-edge family every item has the same A (no per-item values).
     """
     B, F = anchors.shape[:2]
     dt = weights.dt
     P, J, w = smoothing_qp_matrices(F, weights)
     b = smoothing_rhs(anchors, goals, current, dt)
     q = smoothing_q(J, w, b)
-    pattern, perm, const, road_entries, a = constraint_pattern(F, sides)
+    _, _, _, _, a = constraint_pattern(F, sides)
+    families = tuple(f for f in FAMILIES if f in families)
+    pattern, rows, road_csc = _family_pattern(F, sides, families)
     S = sides
     cosf = np.cos(np.pi / S)
-    # the per-item values in A's CSC order at once: the constant entries, then the road
-    # normals at their CSC places
-    A_values = np.broadcast_to(pattern.data, (B, pattern.nnz)).copy()
-    road_csc = _road_places(F, sides)
-    A_values[:, road_csc[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
-    A_values[:, road_csc[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
+    A_values = None
+    if "road_edge" in families:
+        # the per-item values in A's CSC order at once: the constant entries, then the
+        # road normals at their CSC places
+        A_values = np.broadcast_to(pattern.data, (B, pattern.nnz)).copy()
+        A_values[:, road_csc[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
+        A_values[:, road_csc[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
     v0 = current[:, 2:]
     speed0 = np.hypot(v0[:, 0], v0[:, 1])
     tt = np.arange(1, F + 1)
@@ -134,8 +165,8 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
     rhs = ((road_point - current[:, None, :2]) * road_normal).sum(-1) + road_clearance[:, None]
     l_road = np.where(road_on, rhs, -1.0)
     m = pattern.shape[0]
-    l = np.concatenate([np.full((B, 2 * F * S), -np.inf), l_road], 1)
-    u = np.concatenate([u_speed, u_acc, np.full((B, F), np.inf)], 1)
+    l = np.concatenate([np.full((B, 2 * F * S), -np.inf), l_road], 1)[:, rows]
+    u = np.concatenate([u_speed, u_acc, np.full((B, F), np.inf)], 1)[:, rows]
     x0 = None
     if initial is not None:
         x0 = np.array(initial, float)
@@ -177,34 +208,3 @@ def violations(states: np.ndarray, current: np.ndarray, speed_max: np.ndarray,
     rd_v = np.where(road_on, -gap, -np.inf).max(1)
     return {k: np.maximum(x, 0.0) for k, x in
             (("speed", sp_v), ("acceleration", ac_v), ("road_edge", rd_v))}
-
-
-FAMILIES = ("speed", "acceleration", "road_edge")  # row blocks of constraint_pattern, in order
-
-
-def family_rows(horizon: int, sides: int, families) -> np.ndarray:
-    """Row indices of the given families (names of ``FAMILIES``) in the pattern."""
-    F, S = horizon, sides
-    spans = {"speed": (0, F * S), "acceleration": (F * S, 2 * F * S),
-             "road_edge": (2 * F * S, 2 * F * S + F)}
-    rows = [np.arange(*spans[f]) for f in FAMILIES if f in families]
-    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
-
-
-def select_rows(qp: QuadraticProgram, rows: np.ndarray) -> QuadraticProgram:
-    """The QP with only the constraint ``rows`` (per-item A values carried along).
-
-    A relaxation of ``qp``: its optimum is ``qp``'s whenever it satisfies the dropped
-    rows (convex problem), which the caller checks."""
-    import dataclasses
-
-    tracer = qp.A.copy()
-    tracer.data = np.arange(qp.A.nnz, dtype=float)
-    sub = tracer[rows].tocsc()
-    sub.sort_indices()
-    src = sub.data.astype(np.int64)
-    A = qp.A[rows].tocsc()
-    A.sort_indices()
-    Av = None if qp.A_values is None else np.ascontiguousarray(np.asarray(qp.A_values)[..., src])
-    return dataclasses.replace(qp, A=A, A_values=Av, l=np.ascontiguousarray(qp.l[..., rows]),
-                               u=np.ascontiguousarray(qp.u[..., rows]))

@@ -35,8 +35,7 @@ from pydantic import Field
 
 from mps_opt.data.types import ObjectType
 from mps_opt.factors.graph import CandidateBatch, prepare
-from mps_opt.formulations._constrained import (FAMILIES, constrained_smoothing_qp, family_rows,
-                                               select_rows, violations)
+from mps_opt.formulations._constrained import FAMILIES, constrained_smoothing_qp, violations
 from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.formulations.base import FormulationConfig, Refinement, SolverSlot, _Strict
 from mps_opt.formulations.selection import softmin_draw
@@ -200,11 +199,16 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     fallbacks = iterations = 0
     if len(idx):
         sub = {k: v[idx] for k, v in args.items()}
-        qp = constrained_smoothing_qp(anchors[rep[idx]], goals[rep[idx]], c[idx],
-                                      batch_weights(cfg), sides=cfg.limits.polygon_sides,
-                                      initial=X0[idx], **sub)
-        sol, st, iterations, resolved = _solve_screened(cfg, backend, qp, v, idx, c[idx], sub,
-                                                        batch.dt)
+
+        def build(items, families=FAMILIES):
+            """The QP of the trajectories idx[items] with the rows of ``families``."""
+            return constrained_smoothing_qp(
+                anchors[rep[idx[items]]], goals[rep[idx[items]]], c[idx[items]],
+                batch_weights(cfg), sides=cfg.limits.polygon_sides, initial=X0[idx[items]],
+                families=families, **{k: a[items] for k, a in sub.items()})
+
+        sol, st, iterations, resolved = _solve_screened(cfg, backend, build, v, idx, c[idx],
+                                                        sub, batch.dt, F)
         good = np.array([SolveStatus(s).ok for s in st], bool)
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
@@ -228,9 +232,11 @@ def distinct_rows(keys: np.ndarray):
     return rep, inverse.reshape(-1)
 
 
-def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub, dt):
+def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, sub, dt, F):
     """Solve the QPs of the trajectories ``idx`` -> (solution [B, F, 4], statuses [B],
     iterations, re-solves: the counts of the backends' ``extras["resolved"]``).
+    ``build(items, families)``: the QP of the items (indices into idx) with the rows of
+    those families.
 
     With ``screen_families`` the trajectories whose unconstrained optimum violates the
     most common set of row families (speed, acceleration, road edge; on the real scene:
@@ -238,14 +244,14 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
     others, and every one whose relaxed optimum violates a dropped family (> tolerance),
     are solved with every row. Exact: a relaxation's optimum that satisfies every row is
     the optimum (convex QP)."""
-    F = qp.variable_shape[0]
     S = cfg.limits.polygon_sides
+    B = len(idx)
+    everything = np.arange(B)
     if not (cfg.screen and cfg.screen_families) or v is None:
-        res = backend.solve(qp)
+        res = backend.solve(build(everything))
         return (np.asarray(res.solution), np.asarray(res.statuses).reshape(-1), res.iterations,
                 Counter(res.extras.get("resolved", {})))
     resolved: Counter = Counter()
-    B = len(idx)
     fam = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
     sol = np.zeros((B, F, 4))
     st = np.empty(B, dtype=object)
@@ -257,10 +263,9 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
     common = int(values[np.argmax(counts)])
     first = np.flatnonzero(codes == common) if not fam[codes == common].all() else \
         np.zeros(0, np.int64)
-    rest = np.setdiff1d(np.arange(B), first)
+    rest = np.setdiff1d(everything, first)
     if len(first):
-        rows = family_rows(F, S, [f for i, f in enumerate(FAMILIES) if common >> i & 1])
-        res = backend.solve(select_rows(_take(qp, first), rows))
+        res = backend.solve(build(first, [f for i, f in enumerate(FAMILIES) if common >> i & 1]))
         resolved.update(res.extras.get("resolved", {}))
         sol[first] = np.asarray(res.solution)
         st[first] = list(np.asarray(res.statuses).reshape(-1))
@@ -270,23 +275,12 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, qp, v, idx, current, sub,
         bind = np.stack([vv[f] > cfg.tolerance for f in FAMILIES], 1).any(1)
         rest = np.concatenate([rest, first[bind]])  # a dropped family binds
     if len(rest):
-        res = backend.solve(_take(qp, rest))
+        res = backend.solve(build(rest))
         resolved.update(res.extras.get("resolved", {}))
         sol[rest] = np.asarray(res.solution)
         st[rest] = list(np.asarray(res.statuses).reshape(-1))
         iterations = max(iterations, res.iterations)
     return sol, st, iterations, resolved
-
-
-def _take(qp, rows):
-    """The QP of the items ``rows`` of a flat [B] batch."""
-    import dataclasses
-
-    cut = lambda a: None if a is None else np.asarray(a)[rows]  # noqa: E731
-    return dataclasses.replace(qp, q=qp.q[rows], l=qp.l[rows], u=qp.u[rows],
-                               A_values=cut(qp.A_values), initial=cut(qp.initial),
-                               offset=cut(qp.offset), constant=cut(qp.constant),
-                               valid=cut(qp.valid))
 
 
 def batch_weights(cfg: FormulationConfig):

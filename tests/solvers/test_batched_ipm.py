@@ -10,7 +10,7 @@ import pytest
 import scipy.sparse as sp
 
 from mps_opt.formulations._constrained import (constrained_smoothing_qp, family_rows,
-                                               select_rows, violations)
+                                               violations)
 from mps_opt.formulations.constrained_qp import ConstrainedQPConfig, solve_constrained
 from mps_opt.problems import QuadraticProgram, SolveStatus
 from mps_opt.solvers import registry
@@ -110,16 +110,24 @@ def test_family_screening_gives_the_same_states():
     assert relative_deviation(fam[0], full[0], cur) < TOL
 
 
-def test_select_rows_keeps_per_item_values():
+def test_a_family_relaxation_is_the_full_qp_restricted_to_its_rows():
     pr, lim = _limits_problem()
     qp = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights, **lim)
-    rows = family_rows(25, 8, ["road_edge"])
-    sub = select_rows(qp, rows)
-    for b in (2, 4):
-        A = qp.A.copy(); A.data = qp.A_values[b]
-        S = sub.A.copy(); S.data = sub.A_values[b]
-        np.testing.assert_array_equal(S.toarray(), A.toarray()[rows])
-    np.testing.assert_array_equal(sub.l, qp.l[:, rows])
+    for families in (["road_edge"], ["acceleration"], ["speed", "road_edge"]):
+        rows = family_rows(25, 8, families)
+        sub = constrained_smoothing_qp(pr.anchors, pr.goals, pr.current, pr.weights,
+                                       families=families, **lim)
+        # without the road rows every item has the same A (no per-item values)
+        assert (sub.A_values is None) == ("road_edge" not in families)
+        for b in (2, 4):
+            A = qp.A.copy(); A.data = qp.A_values[b]
+            S = sub.A.copy()
+            if sub.A_values is not None:
+                S.data = sub.A_values[b]
+            np.testing.assert_array_equal(S.toarray(), A.toarray()[rows])
+        np.testing.assert_array_equal(sub.l, qp.l[:, rows])
+        np.testing.assert_array_equal(sub.u, qp.u[:, rows])
+        np.testing.assert_array_equal(sub.q, qp.q)
 
 
 def test_infeasible_items_are_statuses():
