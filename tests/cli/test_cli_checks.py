@@ -221,6 +221,10 @@ def test_load_scenario_seeks_to_its_record(tmp_path):
         load_scenario(cut, 22)
 
 
+def _default_sigint():
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_path):
     path = shard(tmp_path / "shard.tfrecord", 40)
     out = tmp_path / "run"
@@ -232,7 +236,12 @@ def test_ctrl_c_with_two_workers_exits_130_with_one_line_and_keeps_outputs(tmp_p
     proc = subprocess.Popen([sys.executable, "-m", "mps_opt", "simulate", str(path), *slower,
                              "--workers", "2", "--out", str(out)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)  # its own group, as a terminal's job
+                            start_new_session=True,  # its own group, as a terminal's job
+                            # and Ctrl-C's default action, as a terminal gives it: under a
+                            # background shell job (``cmd &``) SIGINT is ignored, the child
+                            # would inherit that (Python then never raises
+                            # KeyboardInterrupt) and the run would just finish
+                            preexec_fn=_default_sigint)
     deadline = time.time() + 300
     while time.time() < deadline and not list(out.glob("*.stats.json")):
         time.sleep(0.1)
