@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
@@ -185,26 +186,61 @@ def violations(states: np.ndarray, current: np.ndarray, speed_max: np.ndarray,
                sides: int = 8) -> dict[str, np.ndarray]:
     """[B] largest violation (>= 0) of each kind of row at states [B, F, 4] (world):
     finite-difference speed (m/s) and acceleration (m/s^2 * dt) against the polygons
-    imposed, road in metres."""
+    imposed, road in metres. One compiled pass per trajectory (the screening runs on
+    every distinct trajectory of a call)."""
+    from mps_opt.compiled import launch
+
     B, F = states.shape[:2]
     _, _, _, _, a = constraint_pattern(F, sides)
-    cosf = np.cos(np.pi / sides)
-    speed0 = np.hypot(current[:, 2], current[:, 3])
-    tt = np.arange(1, F + 1)
-    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf
-    h = np.maximum((speed_max * cosf)[:, None],
-                   np.where(np.isfinite(accel_max)[:, None],
-                            speed0[:, None] - acc_step[:, None] * tt, -np.inf))
-    p = states[..., :2]
-    prev = np.concatenate([current[:, None, :2], p[:, :-1]], 1)
-    fd = (p - prev) / dt  # finite-difference velocity [B, F, 2]
-    proj = fd @ a.T  # [B, F, S]
-    sp_v = np.where(np.isfinite(speed_max)[:, None], proj.max(-1) - h, -np.inf).max(1)
-    fprev = np.concatenate([current[:, None, 2:], fd[:, :-1]], 1)
-    dproj = (fd - fprev) @ a.T
-    ac_v = np.where(np.isfinite(accel_max)[:, None], dproj.max(-1) - acc_step[:, None],
-                    -np.inf).max(1)
-    gap = ((states[..., :2] - road_point) * road_normal).sum(-1) - road_clearance[:, None]
-    rd_v = np.where(road_on, -gap, -np.inf).max(1)
-    return {k: np.maximum(x, 0.0) for k, x in
-            (("speed", sp_v), ("acceleration", ac_v), ("road_edge", rd_v))}
+    out = np.zeros((B, 3))
+    f64 = lambda x: np.ascontiguousarray(x, np.float64)  # noqa: E731
+    launch(_violation_pass, (f64(states), f64(current), f64(speed_max), f64(accel_max),
+                             f64(road_normal), f64(road_point),
+                             np.ascontiguousarray(road_on, np.bool_), f64(road_clearance),
+                             float(dt), f64(a), float(np.cos(np.pi / sides)), out))
+    return {"speed": out[:, 0], "acceleration": out[:, 1], "road_edge": out[:, 2]}
+
+
+@numba.njit(cache=True, parallel=True)
+def _violation_pass(st, cur, vmax, amax, nrm, pt, on, clear, dt, a, cosf, out):
+    """out [B, 3]: the speed, acceleration and road-edge violations of :func:`violations`
+    (the rows of :func:`constrained_smoothing_qp` at the states, limits as there)."""
+    B, F = st.shape[0], st.shape[1]
+    S = a.shape[0]
+    for b in numba.prange(B):
+        v_ok = np.isfinite(vmax[b])
+        a_ok = np.isfinite(amax[b])
+        acc_step = amax[b] * dt * cosf if a_ok else 0.0
+        speed0 = np.hypot(cur[b, 2], cur[b, 3])
+        px, py = cur[b, 0], cur[b, 1]
+        vx0, vy0 = cur[b, 2], cur[b, 3]
+        sp = -np.inf
+        ac = -np.inf
+        rd = -np.inf
+        for t in range(F):
+            x, y = st[b, t, 0], st[b, t, 1]
+            fx = (x - px) / dt
+            fy = (y - py) / dt
+            if v_ok:
+                h = vmax[b] * cosf
+                if a_ok:
+                    h = max(h, speed0 - acc_step * (t + 1))
+                best = -np.inf
+                for k in range(S):
+                    best = max(best, fx * a[k, 0] + fy * a[k, 1])
+                sp = max(sp, best - h)
+            if a_ok:
+                dx, dy = fx - vx0, fy - vy0
+                best = -np.inf
+                for k in range(S):
+                    best = max(best, dx * a[k, 0] + dy * a[k, 1])
+                ac = max(ac, best - acc_step)
+            if on[b, t]:
+                gap = ((x - pt[b, t, 0]) * nrm[b, t, 0] + (y - pt[b, t, 1]) * nrm[b, t, 1]
+                       - clear[b])
+                rd = max(rd, -gap)
+            px, py = x, y
+            vx0, vy0 = fx, fy
+        out[b, 0] = max(sp, 0.0)
+        out[b, 1] = max(ac, 0.0)
+        out[b, 2] = max(rd, 0.0)

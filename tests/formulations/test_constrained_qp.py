@@ -217,3 +217,40 @@ def test_limits_of_some_rows_equal_those_of_the_whole_batch():
     assert full["road_on"].any()  # road half-planes apply on the real scene
     for key, v in full.items():
         np.testing.assert_array_equal(sub[key], v.reshape((K * J * N,) + v.shape[3:])[rows])
+
+
+def _violations_numpy(states, current, speed_max, accel_max, road_normal, road_point,
+                      road_on, road_clearance, dt, sides=8):
+    """The array form of the rows' violations (what the compiled pass replaced)."""
+    from mps_opt.formulations._constrained import constraint_pattern
+
+    F = states.shape[1]
+    a = constraint_pattern(F, sides)[4]
+    cosf = np.cos(np.pi / sides)
+    speed0 = np.hypot(current[:, 2], current[:, 3])
+    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf
+    h = np.maximum((speed_max * cosf)[:, None],
+                   np.where(np.isfinite(accel_max)[:, None],
+                            speed0[:, None] - acc_step[:, None] * np.arange(1, F + 1), -np.inf))
+    p = states[..., :2]
+    fd = (p - np.concatenate([current[:, None, :2], p[:, :-1]], 1)) / dt
+    sp_v = np.where(np.isfinite(speed_max)[:, None], (fd @ a.T).max(-1) - h, -np.inf).max(1)
+    fprev = np.concatenate([current[:, None, 2:], fd[:, :-1]], 1)
+    ac_v = np.where(np.isfinite(accel_max)[:, None],
+                    ((fd - fprev) @ a.T).max(-1) - acc_step[:, None], -np.inf).max(1)
+    gap = ((p - road_point) * road_normal).sum(-1) - road_clearance[:, None]
+    rd_v = np.where(road_on, -gap, -np.inf).max(1)
+    return {"speed": np.maximum(sp_v, 0), "acceleration": np.maximum(ac_v, 0),
+            "road_edge": np.maximum(rd_v, 0)}
+
+
+def test_compiled_violations_equal_the_array_form():
+    pr, lim = _limits_problem()
+    X = smoothing_solution_dense(pr)  # unconstrained: breaks the limits
+    X = X + np.random.default_rng(1).normal(scale=0.2, size=X.shape)
+    X[2:5, :, 1] -= 16.0  # across the road line 15 m below the start (rows on from step 8)
+    got = violations(X, pr.current, dt=0.1, **lim)
+    want = _violations_numpy(X, pr.current, dt=0.1, **lim)
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=1e-12)
+        assert (want[key] > 0).any()  # every kind is violated somewhere here
