@@ -225,11 +225,33 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
 
 def distinct_rows(keys: np.ndarray):
     """(rep [U] index of the first row of each distinct row of keys [B, D], inverse [B]
-    the distinct row of each row): rows are equal when their bytes are."""
+    the distinct row of each row): rows are equal when their bytes are.
+
+    Rows are grouped by a 64-bit hash of their bytes; every row is then compared with
+    its group's first row, and on a collision (never seen, but possible) the rows are
+    sorted by their bytes instead."""
     keys = np.ascontiguousarray(keys)
+    words = keys.view(np.uint64).reshape(len(keys), -1) if keys.dtype.itemsize == 8 else None
+    if words is not None and len(keys):
+        h = _row_hash(words)
+        _, rep, inverse = np.unique(h, return_index=True, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        if (words == words[rep[inverse]]).all():
+            return rep, inverse
     view = keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
     _, rep, inverse = np.unique(view, return_index=True, return_inverse=True)
     return rep, inverse.reshape(-1)
+
+
+def _row_hash(words: np.ndarray) -> np.ndarray:
+    """[B] uint64 hash of each row of words [B, D] (a multiply-xorshift mix per word)."""
+    h = np.full(len(words), np.uint64(0x9E3779B97F4A7C15))
+    with np.errstate(over="ignore"):
+        for d in range(words.shape[1]):
+            h ^= words[:, d]
+            h *= np.uint64(0xBF58476D1CE4E5B9)
+            h ^= h >> np.uint64(31)
+    return h
 
 
 def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, sub, dt, F):

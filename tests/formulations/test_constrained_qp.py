@@ -254,3 +254,18 @@ def test_compiled_violations_equal_the_array_form():
     for key in want:
         np.testing.assert_allclose(got[key], want[key], rtol=1e-12, atol=1e-12)
         assert (want[key] > 0).any()  # every kind is violated somewhere here
+
+
+def test_distinct_rows_groups_equal_rows_even_when_hashes_collide(monkeypatch):
+    from mps_opt.formulations import constrained_qp
+
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(7, 5))
+    keys = base[rng.integers(0, 7, 40)]
+    for collide in (False, True):
+        if collide:  # every row gets the same hash: the byte sort must take over
+            monkeypatch.setattr(constrained_qp, "_row_hash", lambda w: np.zeros(len(w), np.uint64))
+        rep, inverse = constrained_qp.distinct_rows(keys)
+        np.testing.assert_array_equal(keys[rep[inverse]], keys)
+        assert len(rep) == len(np.unique(keys, axis=0))
+        assert all(rep[inverse[i]] <= i for i in range(len(keys)))  # the first of each group
