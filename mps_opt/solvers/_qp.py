@@ -5,7 +5,9 @@ through an object set up once per sparsity pattern; this module loops over the b
 (optionally over a thread pool: OSQP and Clarabel release the GIL while solving),
 assembles the :class:`SolveResult` and lowers a :class:`SmoothingProblem` to a QP and
 back. Failed items never raise: they get a status, and for smoothing problems the
-unrefined anchors as the solution (velocities by finite differences).
+unrefined anchors as the solution (velocities by finite differences). The compiled
+batched backends (active_set, batched_ipm) share :class:`KernelPattern`: A in CSR order
+with its per-item entries apart, and P as a band.
 """
 
 from __future__ import annotations
