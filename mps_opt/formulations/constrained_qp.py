@@ -140,7 +140,7 @@ def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: 
         nrm, cp, _, found = grid.half_planes(a)
         # on the road now by the nearest edge at any distance (the grid only looks within
         # the radius; an agent off the road now is never pulled onto it), per (k, n)
-        kn, first, back = np.unique(ks * N + ns, return_index=True, return_inverse=True)
+        _, first, back = np.unique(ks * N + ns, return_index=True, return_inverse=True)
         p0 = batch.current[ks[first], ns[first], :2] + batch.origin  # [P, 2]
         _, _, clear0, _ = grid.exact_half_planes(p0)
         on_road_now = clear0 >= 0
@@ -166,10 +166,10 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     Status counts, fallbacks (trajectories left at the unconstrained optimum because their
     QP failed) and the qp count are per trajectory, except the backends' re-solves
     (``"<status>-><fallback>"`` counts: QPs a backend handed to its own fallback), which
-    are per distinct QP. A trajectory's QP is
-    a function of its agent, current state, anchors and goal only, and candidates repeat an agent's future often (one
-    rollout of the bundled scene: about 1,000 distinct (agent, anchors) of 3,000; at the
-    first replan the rollouts share their current state too), so each distinct one is
+    are per distinct QP. A trajectory's QP is a function of its agent, current state,
+    anchors and goal only, and candidates repeat an agent's future often (one rollout of
+    the bundled scene: about 1,000 distinct (agent, anchors) of 3,000; at the first
+    replan the rollouts share their current state too), so each distinct one is
     screened and solved once and its answer shared."""
     K, J, N, F = batch.shape
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))

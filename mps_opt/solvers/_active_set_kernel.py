@@ -4,22 +4,25 @@ in parallel (numba ``prange``, one item per task).
 
 Per item: ``min 0.5 x'Px + q'x  s.t.  g_i . x <= h_i`` over the one-sided rows (the
 finite upper sides ``a_r x <= u_r`` and lower sides ``-a_r x <= -l_r`` of A's rows; an
-equality row is its two sides). With ``C = P^-1`` (applied as a banded solve with the
-Cholesky factor of P, shared by every item) and ``c_i = C g_i`` the method starts at the
-unconstrained optimum ``x = -C q`` with no active row and repeats: take the most violated row p; with the active set W and the Cholesky factor L
-of ``M_W = G_W C G_W'``,
+equality row is its two sides). With ``C = P^-1`` (dense, shared by every item) and the
+active set W (multipliers lambda_W, L the Cholesky factor of ``M_W = G_W C G_W'``), the
+method starts at the unconstrained optimum ``x = -C q`` with W empty and repeats: take
+the most violated row p, and with
 
-    r = M_W^-1 G_W c_p,    d = c_p - sum_w r_w c_w,    (G d)_p = g_p . d,
+    y = L^-1 G_W C g_p,    r = L'^-1 y,    (G d)_p = g_p C g_p - y . y
 
-step ``x -= t d``, ``lambda_W -= t r``, ``lambda_p += t`` with t the smaller of the full
+(d the primal direction ``C g_p - C G_W' r``, never formed) take the smaller of the full
 step ``t2 = violation_p / (G d)_p`` (p becomes tight and joins W) and the partial step
 ``t1 = min_{w: r_w > 0} lambda_w / r_w`` (that row's multiplier reaches 0 and it leaves
-W; then the same p again). Every step keeps the KKT stationarity and the dual signs, and
-the objective grows, so the method ends (in exact arithmetic) at the optimum or proves
-the QP infeasible (p depends on W, ``(G d)_p ~ 0``, and no row can leave).
+W; then the same p again): ``lambda_W -= t r``, ``lambda_p += t``. Every step keeps the
+KKT stationarity and the dual signs, and the objective grows, so the method ends (in
+exact arithmetic) at the optimum or proves the QP infeasible (p depends on W,
+``(G d)_p ~ 0``, and no row can leave). The primal point ``x = C (-q - G_W' lambda)`` is
+formed when a row joins W, by a banded solve with the Cholesky factor of P.
 
-A step costs O(|W|^2 + n p + nnz(A)) (p: the band of P); the set of a constrained smoothing QP holds a few to a
-few tens of rows, so an item costs well under an interior point's factorizations.
+A step that drops a row costs O(|W|^2), one that adds a row O(|W|^2 + |W| nnz(g)^2 + n p
++ nnz(A)) (p: the band of P); the set of a constrained smoothing QP holds a few to a few
+tens of rows.
 """
 
 from __future__ import annotations
@@ -27,18 +30,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from mps_opt.solvers._ipm_kernel import _band_mult, _band_solve
+from mps_opt.solvers._ipm_kernel import (_a_mult, _band_mult, _band_solve, _bound_scale,
+                                         _item_values)
 
 OPTIMAL, MAX_ITERATIONS, NUMERICAL_ERROR, INFEASIBLE = 0, 1, 2, 3
-
-
-@numba.njit(cache=True, inline="always")
-def _row_dot(indptr, cols, a, r, sign, v):
-    """sign * a_r . v."""
-    acc = 0.0
-    for e in range(indptr[r], indptr[r + 1]):
-        acc += a[e] * v[cols[e]]
-    return sign * acc
 
 
 @numba.njit(cache=True, inline="always")
@@ -102,11 +97,7 @@ def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
     for w in range(k):
         _add_row(indptr, cols, a, wrow[w], -wsign[w] * lam[w], x)
     _band_solve(Lb, p, n, x)
-    for r in range(len(indptr) - 1):
-        acc = 0.0
-        for e in range(indptr[r], indptr[r + 1]):
-            acc += a[e] * x[cols[e]]
-        Ax[r] = acc
+    _a_mult(indptr, cols, a, x, Ax)
 
 
 @numba.njit(cache=True)
@@ -120,16 +111,8 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
     row O(|W|^2 + |W| nnz(g)^2 + n p + nnz(A))."""
     n = len(q)
     m = len(indptr) - 1
-    a = np.empty(len(cols))
-    for e in range(len(cols)):
-        a[e] = const[e] if slot[e] < 0 else av[slot[e]]
-    bscale = 0.0
-    for r in range(m):
-        if np.isfinite(u[r]) and abs(u[r]) < 1e5:
-            bscale = max(bscale, abs(u[r]))
-        if np.isfinite(l[r]) and abs(l[r]) < 1e5:
-            bscale = max(bscale, abs(l[r]))
-    tolp = tol_feas * (1.0 + bscale)
+    a = _item_values(const, slot, av)
+    tolp = tol_feas * _bound_scale(l, u)
     Ax = np.empty(m)
     limit = min(max_active, n)
     cap = min(limit, 32)  # grown by doubling: most sets are small
@@ -244,8 +227,9 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
                 gcp[w] = gcp[w + 1]
             k -= 1
     if status == OPTIMAL:
-        # verified on the KKT conditions of the original QP at x recomputed from the
-        # multipliers: x = C (-q - G_W' lambda)
+        # verified on the KKT conditions of the original QP. x and Ax are those that
+        # _primal formed from the final multipliers (the last change of W was a row
+        # joining it), so only G' lambda is new here.
         gl = np.zeros(n)
         lmax = 0.0
         lmin = 0.0
@@ -253,15 +237,9 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
             lmax = max(lmax, abs(lam[w]))
             lmin = min(lmin, lam[w])
             _add_row(indptr, cols, a, wrow[w], wsign[w] * lam[w], gl)
-        for i in range(n):
-            x[i] = -q[i] - gl[i]
-        _band_solve(Lb, p, n, x)
         worst = 0.0
         for r in range(m):
-            acc = 0.0
-            for e in range(indptr[r], indptr[r + 1]):
-                acc += a[e] * x[cols[e]]
-            worst = max(worst, max(acc - u[r], l[r] - acc))
+            worst = max(worst, max(Ax[r] - u[r], l[r] - Ax[r]))
         px = np.empty(n)
         _band_mult(Pb, p, n, x, px)
         res = 0.0

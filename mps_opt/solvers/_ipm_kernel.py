@@ -87,6 +87,29 @@ def _a_mult(indptr, cols, a, x, out):
 
 
 @numba.njit(cache=True, inline="always")
+def _item_values(const, slot, av):
+    """A's values of one item in CSR order: ``const``, with each entry that has a slot
+    taken from the item's values ``av``."""
+    a = np.empty(len(const))
+    for e in range(len(const)):
+        a[e] = const[e] if slot[e] < 0 else av[slot[e]]
+    return a
+
+
+@numba.njit(cache=True, inline="always")
+def _bound_scale(l, u):
+    """1 + the largest finite bound of magnitude below 1e5 (the primal residual's scale:
+    a far bound of a row that does not apply must not loosen the test)."""
+    out = 0.0
+    for r in range(len(u)):
+        if np.isfinite(u[r]) and abs(u[r]) < 1e5:
+            out = max(out, abs(u[r]))
+        if np.isfinite(l[r]) and abs(l[r]) < 1e5:
+            out = max(out, abs(l[r]))
+    return 1.0 + out
+
+
+@numba.njit(cache=True, inline="always")
 def _at_mult(indptr, cols, a, y, out):
     """out = A' y."""
     m = len(indptr) - 1
@@ -124,9 +147,7 @@ def _solve_item(q, l, u, av, x, Pb, p, indptr, cols, const, slot, tol_feas, tol_
     m = len(indptr) - 1
     pw = p + 1
     nb = n * pw
-    a = np.empty(len(cols))
-    for e in range(len(cols)):
-        a[e] = const[e] if slot[e] < 0 else av[slot[e]]
+    a = _item_values(const, slot, av)
     onu = np.isfinite(u)
     onl = np.isfinite(l)
     su = np.ones(m)
@@ -136,21 +157,16 @@ def _solve_item(q, l, u, av, x, Pb, p, indptr, cols, const, slot, tol_feas, tol_
     Ax = np.empty(m)
     _a_mult(indptr, cols, a, x, Ax)
     nact = 0
-    bscale = 0.0
     for r in range(m):
         if onu[r]:
             su[r] = max(u[r] - Ax[r], 1.0)
             zu[r] = 1.0
             nact += 1
-            if abs(u[r]) < 1e5:
-                bscale = max(bscale, abs(u[r]))
         if onl[r]:
             sl[r] = max(Ax[r] - l[r], 1.0)
             zl[r] = 1.0
             nact += 1
-            if abs(l[r]) < 1e5:
-                bscale = max(bscale, abs(l[r]))
-    bscale += 1.0
+    bscale = _bound_scale(l, u)
     nact = max(nact, 1)
     qscale = 0.0
     pdiag = 0.0

@@ -15,7 +15,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Protocol
+from typing import Callable, NamedTuple, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -219,6 +219,41 @@ def item_view(batch: tuple, B: int) -> Callable:
         return np.ascontiguousarray(np.broadcast_to(a, batch + a.shape[-1:]).reshape(B, k))
 
     return item
+
+
+class BatchItems(NamedTuple):
+    """The per-item arrays of a QP batch of B items (shape ``batch``), flattened to
+    contiguous [B, k] once per call: q [B, n], l, u [B, m], Av [B, nnz(A)] and Pv
+    [B, nnz(triu P)] (None when not given); finite [B] the items whose data are finite
+    (NaN bounds count as not finite; infinite bounds are allowed); item the view of
+    :func:`item_view` for further per-item arrays."""
+
+    batch: tuple
+    B: int
+    item: Callable
+    q: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+    Av: np.ndarray | None
+    Pv: np.ndarray | None
+    finite: np.ndarray
+
+
+def batch_items(qp: QuadraticProgram) -> BatchItems:
+    """:class:`BatchItems` of ``qp``."""
+    batch = qp.batch_shape
+    B = int(np.prod(batch)) if batch else 1
+    n, m = qp.num_variables, qp.num_constraints
+    item = item_view(batch, B)
+    q, l, u = item(qp.q, n), item(qp.l, m), item(qp.u, m)
+    Av = None if qp.A_values is None else item(np.asarray(qp.A_values, float), qp.A.nnz)
+    Pv = None if qp.P_values is None else item(np.asarray(qp.P_values, float),
+                                               np.shape(qp.P_values)[-1])
+    finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
+    for a in (Av, Pv):
+        if a is not None:
+            finite &= np.isfinite(a).all(1)
+    return BatchItems(batch, B, item, q, l, u, Av, Pv, finite)
 
 
 def start_items(qp: QuadraticProgram, batch: tuple, B: int, finite: np.ndarray, item):

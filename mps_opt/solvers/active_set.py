@@ -11,11 +11,11 @@ Algorithm (per item; :mod:`mps_opt.solvers._active_set_kernel` has the steps): t
 dual method of Goldfarb and Idnani on the one-sided rows ``g_i . x <= h_i`` (finite
 upper bounds: g = a, h = u; finite lower bounds: g = -a, h = -l; an equality row is its
 two sides) and the shared ``C = P^-1`` (dense, from P's banded Cholesky factor; the
-entries of ``G_W C G_W'`` are read from it, and the primal point is a banded solve). It adds the most violated row, takes
-partial steps that drop the rows whose multiplier reaches zero, and keeps the KKT
-stationarity and the dual signs at every step; it ends at the optimum or with a proof
-of infeasibility. The answer is then *verified* on the KKT conditions of the original
-QP at x recomputed from the multipliers:
+entries of ``G_W C G_W'`` are read from it, and the primal point is a banded solve). It
+adds the most violated row, takes partial steps that drop the rows whose multiplier
+reaches zero, and keeps the KKT stationarity and the dual signs at every step; it ends
+at the optimum or with a proof of infeasibility. The answer is then *verified* on the
+KKT conditions of the original QP at x formed from the final multipliers:
 
     primal   max(G x - h) <= tol_feas (1 + ||finite |h| < 1e5||_inf),
     dual     lambda >= -tol_dual (1 + ||lambda||_inf),
@@ -44,7 +44,7 @@ from collections import Counter
 import numpy as np
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import (FallbackQPBackend, item_view, kernel_pattern, qp_result,
+from mps_opt.solvers._qp import (FallbackQPBackend, batch_items, kernel_pattern, qp_result,
                                  start_items)
 from mps_opt.solvers.registry import SolverConfig
 
@@ -103,19 +103,10 @@ class ActiveSetBackend(FallbackQPBackend):
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
         cfg = self.config.with_options(kw) if kw else self.config
         t0 = time.perf_counter()
-        batch = qp.batch_shape
-        B = int(np.prod(batch)) if batch else 1
-        n, m = qp.num_variables, qp.num_constraints
-        item = item_view(batch, B)
         if qp.P_values is not None:
             return self._unsupported(qp, "per-item P values", cfg, t0)
-        q = item(qp.q, n)
-        l = item(qp.l, m)
-        u = item(qp.u, m)
-        Av = None if qp.A_values is None else item(np.asarray(qp.A_values, float), qp.A.nnz)
-        finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
-        if Av is not None:
-            finite &= np.isfinite(Av).all(1)
+        n = qp.num_variables
+        batch, B, item, q, l, u, Av, _, finite = batch_items(qp)
         pat, Av = kernel_pattern(qp, Av)
         if pat.p_bandwidth > cfg.max_bandwidth:
             return self._unsupported(qp, f"band of P {pat.p_bandwidth} > max_bandwidth", cfg, t0)

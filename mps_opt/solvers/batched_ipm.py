@@ -43,10 +43,9 @@ from collections import Counter
 from typing import Literal
 
 import numpy as np
-import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import (FallbackQPBackend, item_view, kernel_pattern, qp_result,
+from mps_opt.solvers._qp import (FallbackQPBackend, batch_items, kernel_pattern, qp_result,
                                  start_items)
 from mps_opt.solvers.registry import SolverConfig
 
@@ -83,25 +82,12 @@ class BatchedIpmBackend(FallbackQPBackend):
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
         cfg = self.config.with_options(kw)
         t0 = time.perf_counter()
-        batch = qp.batch_shape
-        B = int(np.prod(batch)) if batch else 1
-        n, m = qp.num_variables, qp.num_constraints
-        item = item_view(batch, B)
-        q = item(qp.q, n)
-        l = item(qp.l, m)
-        u = item(qp.u, m)
-        Av = None if qp.A_values is None else item(np.asarray(qp.A_values, float), qp.A.nnz)
-        Pv = None if qp.P_values is None else item(np.asarray(qp.P_values, float),
-                                                   np.shape(qp.P_values)[-1])
-        finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
-        if Av is not None:
-            finite &= np.isfinite(Av).all(1)
+        n = qp.num_variables
+        batch, B, item, q, l, u, Av, Pv, finite = batch_items(qp)
         pat, Av = kernel_pattern(qp, Av)
         if pat.bandwidth > cfg.max_bandwidth or (0 < B < cfg.min_batch and cfg.fallback):
             return self._whole_to_fallback(
                 qp, f"bandwidth {pat.bandwidth} > max_bandwidth {cfg.max_bandwidth}", cfg, t0)
-        if Pv is not None:
-            finite &= np.isfinite(Pv).all(1)
         x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
         resolve_max = cfg.on_max_iterations == "fallback"
         if len(todo):

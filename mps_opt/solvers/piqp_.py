@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from mps_opt.problems import QuadraticProgram, SolveResult, SolveStatus
-from mps_opt.solvers._qp import QPBackendBase, item_view, qp_result, start_items
+from mps_opt.solvers._qp import QPBackendBase, batch_items, qp_result, start_items
 from mps_opt.solvers.registry import SolverConfig
 
 
@@ -170,19 +170,8 @@ class PiqpBackend(QPBackendBase):
     def solve_qp(self, qp: QuadraticProgram, **kw) -> SolveResult:
         cfg = self.config.with_options(kw) if kw else self.config
         t0 = time.perf_counter()
-        batch = qp.batch_shape
-        B = int(np.prod(batch)) if batch else 1
-        n, m = qp.num_variables, qp.num_constraints
         # the per-item arrays flattened to [B, k] once (one broadcast per call, not per item)
-        item = item_view(batch, B)
-        q, l, u = item(qp.q, n), item(qp.l, m), item(qp.u, m)
-        Av = None if qp.A_values is None else item(np.asarray(qp.A_values, float), qp.A.nnz)
-        Pv = None if qp.P_values is None else item(np.asarray(qp.P_values, float),
-                                                   np.shape(qp.P_values)[-1])
-        finite = np.isfinite(q).all(1) & ~np.isnan(l).any(1) & ~np.isnan(u).any(1)
-        for a in (Av, Pv):
-            if a is not None:
-                finite &= np.isfinite(a).all(1)
+        batch, B, item, q, l, u, Av, Pv, finite = batch_items(qp)
         x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
         solver = _PiqpItemSolver(qp, cfg) if len(todo) else None
         for b in todo:
