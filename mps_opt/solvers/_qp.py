@@ -354,8 +354,7 @@ class KernelPattern:
         items (or None)."""
         n = qp.num_variables
         self.n = n
-        Pu = sp.triu(qp.P, format="csc")
-        Pu.sort_indices()
+        Pu = upper_triangle(qp.P)  # P is CSC with sorted indices (QuadraticProgram)
         A = qp.A.tocsc()
         A.sort_indices()
         p_i = np.asarray(Pu.indices, np.int64)
@@ -385,12 +384,10 @@ class KernelPattern:
         self.slot = slot_csc[order]
         self.const = np.where(vary, 0.0, A.data)[order]
         self.p_pos = p_i * (p + 1) + (p_j - p_i)  # flat band index of each triu P entry
-        band = np.zeros(n * (p + 1))
-        np.add.at(band, self.p_pos, Pu.data)
-        self.P_band = band
-        own = np.zeros(n * (self.p_bandwidth + 1))  # the band of P at its own width
-        np.add.at(own, p_i * (self.p_bandwidth + 1) + (p_j - p_i), Pu.data)
-        self.P_own_band = own
+        self.P_band = np.bincount(self.p_pos, Pu.data, minlength=n * (p + 1))
+        # the band of P at its own width (the active set's banded solves)
+        own = p_i * (self.p_bandwidth + 1) + (p_j - p_i)
+        self.P_own_band = np.bincount(own, Pu.data, minlength=n * (self.p_bandwidth + 1))
 
     def bands(self, Pv: np.ndarray | None) -> np.ndarray:
         """[1, n (p+1)] the shared band of P, or [B, n (p+1)] from per-item values [B, nnz]."""
