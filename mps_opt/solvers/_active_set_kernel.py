@@ -22,7 +22,9 @@ formed when a row joins W, by a banded solve with the Cholesky factor of P.
 
 A step that drops a row costs O(|W|^2), one that adds a row O(|W|^2 + |W| nnz(g)^2 + n p
 + nnz(A)) (p: the band of P); the set of a constrained smoothing QP holds a few to a few
-tens of rows.
+tens of rows. With a shared H = A C A' (every item has the same A) an added row costs
+O(|W|^2 + m |W|) instead: M_W's entries are H's, and A x is formed from H's rows
+(:func:`_shared_ax`); x is formed once at the end.
 """
 
 from __future__ import annotations
@@ -88,6 +90,29 @@ def _pair_c(indptr, cols, a, r1, s1, r2, s2, C):
 
 
 @numba.njit(cache=True, inline="always")
+def _pair(indptr, cols, a, r1, s1, r2, s2, C, H, shared):
+    """g_1 C g_2: H's entry where the batch shares A (H = A C A'), else from C's."""
+    if shared:
+        return s1 * s2 * H[r1, r2]
+    return _pair_c(indptr, cols, a, r1, s1, r2, s2, C)
+
+
+@numba.njit(cache=True, inline="always")
+def _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax):
+    """Ax = A x0 - A C G_W' lambda = Ax0 - sum_w s_w lambda_w H[r_w] (H = A C A', rows
+    contiguous: O(m |W|) in vector loops, where a banded solve and a sparse product
+    are latency-bound); from the multipliers, so without drift."""
+    m = len(Ax)
+    for i in range(m):
+        Ax[i] = Ax0[i]
+    for w in range(k):
+        coef = wsign[w] * lam[w]
+        row = H[wrow[w]]
+        for i in range(m):
+            Ax[i] -= coef * row[i]
+
+
+@numba.njit(cache=True, inline="always")
 def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
     """x = C (-q - G_W' lambda) (a banded solve) and Ax = A x: the primal point of the
     multipliers, exact (no drift from accumulated steps)."""
@@ -101,7 +126,7 @@ def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
 
 
 @numba.njit(cache=True)
-def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
+def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
                 tol_dual, dependence, max_iter, max_active):
     """One item; x [n] gets the answer. Returns (status, steps).
 
@@ -129,6 +154,8 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
     steps = 0
     status = -1
     _primal(q, indptr, cols, a, 0, wrow, wsign, lam, Lb, p, x, Ax)  # unconstrained optimum
+    shared = H.shape[0] == m and m > 0
+    Ax0 = Ax.copy() if shared else Ax
     while status < 0:
         # the most violated side not in W
         best = tolp
@@ -156,9 +183,9 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
             L2 = np.empty((cap, cap))
             L2[:k, :k] = L[:k, :k]
             L = L2
-        gpcp = _pair_c(indptr, cols, a, prow, psign, prow, psign, C)
+        gpcp = _pair(indptr, cols, a, prow, psign, prow, psign, C, H, shared)
         for w in range(k):  # the new column of M_W: G_W C g_p
-            gcp[w] = _pair_c(indptr, cols, a, wrow[w], wsign[w], prow, psign, C)
+            gcp[w] = _pair(indptr, cols, a, wrow[w], wsign[w], prow, psign, C, H, shared)
         viol = best  # g_p x - h_p, followed along the steps (g_p . d = (G d)_p)
         lam_p = 0.0
         while True:
@@ -212,7 +239,10 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
                 else:
                     inw_l[prow] = True
                 k += 1
-                _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
+                if shared:
+                    _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax)
+                else:
+                    _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
                 break
             # row kb leaves W (its multiplier reached 0); then p again
             if wsign[kb] > 0:
@@ -229,7 +259,10 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
     if status == OPTIMAL:
         # verified on the KKT conditions of the original QP. x and Ax are those that
         # _primal formed from the final multipliers (the last change of W was a row
-        # joining it), so only G' lambda is new here.
+        # joining it; with a shared H they are formed here, exactly), so only G' lambda
+        # is new here.
+        if shared:
+            _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
         gl = np.zeros(n)
         lmax = 0.0
         lmin = 0.0
@@ -255,14 +288,15 @@ def _solve_item(q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_fea
 
 
 @numba.njit(cache=True, parallel=True)
-def _solve_batch(items, q, l, u, av, x, C, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
+def _solve_batch(items, q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
                  tol_dual, dependence, max_iter, max_active, status, iters):
     """The items ``items`` of the batch, in place in x [B, n], status and iters [B]
-    (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; C [n, n] = P^-1, Pb / Lb
-    [n (p+1)] the band of P and of its Cholesky factor)."""
+    (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; C [n, n] = P^-1, H [m, m]
+    = A C A' where every item has the same A, else [0, 0]; Pb / Lb [n (p+1)] the band of
+    P and of its Cholesky factor)."""
     for t in numba.prange(len(items)):
         b = items[t]
-        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], C, Pb, Lb, p, indptr, cols,
+        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], C, H, Pb, Lb, p, indptr, cols,
                              const, slot, tol_feas, tol_dual, dependence, max_iter, max_active)
         status[b] = st
         iters[b] = it

@@ -29,7 +29,14 @@ backend (clarabel), whose status they then get, and each re-solve is counted in
 ``extras["resolved"]`` as ``"<status>-><fallback>"`` (as batched_ipm does).
 
 Items run in a numba kernel, ``threads`` at a time, each on its own (a step costs
-O(|W|^2 + n p + nnz(A)), p the band of P).
+O(|W|^2 + n p + nnz(A)), p the band of P). Where every item has the same A (the
+relaxed pass of ``constrained_qp``: acceleration rows only) and m <= ``shared_rows``,
+the batch shares ``H = A C A'`` [m, m] (computed once and kept for the next call with
+the same A and P): the entries of ``G_W C G_W'`` are H's, and A x after a step is
+``A x0 - H_W lambda_W``, O(m |W|) in vector loops instead of a banded solve and a sparse
+product, which on these sizes are bound by latency (measured on the bundled scene's
+relaxed QPs: 0.54 instead of 1.1 ms per QP, answers within 2e-11). x itself is formed
+once, exactly, for the KKT check. ``extras["shared_h"]`` says whether a batch used it.
 
 Not handled here (the whole call goes to the fallback, its backend reported as
 ``active_set-><fallback>``): per-item P values, a P that is not positive definite or a
@@ -57,6 +64,7 @@ class ActiveSetConfig(SolverConfig):
     # its own is linearly dependent on W (it cannot be added: a dual step instead)
     tol_feas: float = 1e-9  # primal residual relative to (1 + the finite bounds)
     tol_dual: float = 1e-9  # dual sign and stationarity, relative (see the module docstring)
+    shared_rows: int = 2000  # batches with one A of at most this many rows use H = A C A'
     max_bandwidth: int = 64  # of P (the unconstrained optimum by a banded solve)
     threads: int = 2  # items solved at once (numba threads)
     fallback: str = "clarabel"
@@ -82,6 +90,31 @@ def _inverse(Lb: np.ndarray, p: int, n: int) -> np.ndarray:
             _INVERSES.clear()
         _INVERSES[key] = C
     return C
+
+
+_SHARED: dict = {}  # H = A C A' by the bytes of A's pattern and values and of P's factor
+
+
+def _shared_h(qp: QuadraticProgram, pat, C: np.ndarray, Lb: np.ndarray, cfg) -> np.ndarray:
+    """[m, m] H = A C A' where every item has the same A (then the kernel reads M_W's
+    entries and A x from it), kept for the next call with the same A and P; [0, 0] where
+    m exceeds ``shared_rows``."""
+    import scipy.sparse as sp
+
+    m = qp.num_constraints
+    if m > cfg.shared_rows:
+        return np.zeros((0, 0))
+    A = sp.csr_matrix((pat.const, pat.cols, pat.indptr), shape=(m, qp.num_variables))
+    key = (pat.indptr.tobytes(), pat.cols.tobytes(), pat.const.tobytes(), Lb.tobytes())
+    H = _SHARED.get(key)
+    if H is None:
+        AC = np.asarray(A @ C)
+        H = np.ascontiguousarray(A @ AC.T)
+        H = 0.5 * (H + H.T)
+        if len(_SHARED) > 4:
+            _SHARED.clear()
+        _SHARED[key] = H
+    return H
 
 
 _STATUS = [SolveStatus.OPTIMAL, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR,
@@ -111,6 +144,7 @@ class ActiveSetBackend(FallbackQPBackend):
         if pat.p_bandwidth > cfg.max_bandwidth:
             return self._unsupported(qp, f"band of P {pat.p_bandwidth} > max_bandwidth", cfg, t0)
         x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
+        shared = False
         if len(todo):
             from mps_opt.compiled import kernel_threads
             from mps_opt.solvers._active_set_kernel import solve_batch
@@ -121,11 +155,13 @@ class ActiveSetBackend(FallbackQPBackend):
             if not _band_cholesky(Lb, pat.p_bandwidth, n):
                 return self._unsupported(qp, "P is not positive definite", cfg, t0)
             C = _inverse(Lb, pat.p_bandwidth, n)
+            H = _shared_h(qp, pat, C, Lb, cfg) if Av is None else np.zeros((0, 0))
+            shared = H.size > 0
             code = np.zeros(B, np.int64)
             its = np.zeros(B, np.int64)
             av = Av if Av is not None else np.zeros((B, 0))
             with kernel_threads(cfg.threads), np.errstate(all="ignore"):
-                solve_batch(todo.astype(np.int64), q, l, u, av, x, C, Pb, Lb, pat.p_bandwidth,
+                solve_batch(todo.astype(np.int64), q, l, u, av, x, C, H, Pb, Lb, pat.p_bandwidth,
                             pat.indptr, pat.cols, pat.const, pat.slot, cfg.tol_feas,
                             cfg.tol_dual, cfg.dependence, cfg.max_iter, cfg.max_active, code,
                             its)
@@ -138,4 +174,4 @@ class ActiveSetBackend(FallbackQPBackend):
             # the items the active set did not verify go to the fallback backend
             resolved = self._resolve_items(qp, retry, batch, cfg, x, statuses, iters)
         return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
-                         resolved=dict(resolved))
+                         resolved=dict(resolved), shared_h=shared)

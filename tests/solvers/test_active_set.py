@@ -142,3 +142,36 @@ def test_real_scene_constrained_qps_agree_with_clarabel(real_case, families):
     assert fa == fb == 0 and cb == ca  # every QP verified optimal by the active set
     cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
     assert relative_deviation(b, a, cur) < TOL
+
+
+def test_shared_a_batches_use_h_and_agree_with_the_sparse_steps(real_case):
+    # the relaxed pass's QPs (acceleration rows only: one A for every item) go through
+    # H = A C A'; the same QPs with H switched off (shared_rows=0) and by clarabel give
+    # the same optima
+    hist, batch, smooth = real_case
+    K, J, N, F = batch.shape
+    from mps_opt.formulations.constrained_qp import batch_weights, trajectory_limits
+
+    cfg = ConstrainedQPConfig()
+    args = trajectory_limits(cfg, batch, hist, hist.scenario)
+    X0 = np.asarray(smooth, np.float64).reshape(-1, F, 4)
+    cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4)).reshape(-1, 4)
+    flat = {k: v.reshape((-1,) + v.shape[3:]) for k, v in args.items()}
+    v = violations(X0, cur, dt=batch.dt, **flat)
+    idx = np.flatnonzero(v["acceleration"] > 1e-6)
+    assert len(idx) > 5
+    qp = constrained_smoothing_qp(
+        np.asarray(batch.anchors, float).reshape(-1, F, 2)[idx],
+        np.asarray(batch.goals, float).reshape(-1, 2)[idx], cur[idx].astype(float),
+        batch_weights(cfg), families=("acceleration",),
+        **{k: a[idx] for k, a in flat.items()})
+    assert qp.A_values is None
+    with_h = _as(retry_failed=False).solve(qp)
+    without = _as(retry_failed=False, shared_rows=0).solve(qp)
+    ref = registry.get_backend("clarabel").solve(qp)
+    assert with_h.extras["shared_h"] and not without.extras["shared_h"]
+    assert with_h.extras["status_counts"] == {"optimal": len(idx)}
+    assert without.extras["status_counts"] == {"optimal": len(idx)}
+    a, b, c = (np.asarray(r.solution) for r in (with_h, without, ref))
+    assert np.abs(a - b).max() < 1e-8
+    assert relative_deviation(a, c, cur[idx]) < TOL
