@@ -392,6 +392,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     iters = accepted = reused = 0
     status = SolveStatus.OPTIMAL
     f0 = v0 = None
+    f_last = None  # the merit the last round ended at (with that round's headings)
     solvers = _Solvers(backend, qp_options or {})
     for _round in range(1 if fixed else max(1, s.heading_rounds)):
         sc = scene if fixed else dataclasses.replace(
@@ -402,8 +403,8 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             f0, v0 = f_r, v_r
         if _round > 0 and v_r <= 1e-3:
             break  # the refreshed headings expose no violation
-        if _round > 0 and status == SolveStatus.OPTIMAL and \
-                f_r - f <= s.tolerance * (1.0 + abs(f)):
+        if f_last is not None and status == SolveStatus.OPTIMAL and \
+                f_r - f_last <= s.tolerance * (1.0 + abs(f_last)):
             # the last round stopped as converged (predicted decrease below tolerance) and
             # the refreshed headings raise the merit by less than that tolerance: another
             # round mostly solves one QP only to stop again
@@ -411,6 +412,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
         X, status, it, acc, f, v, re = _rounds(X, sc, weights, s, solvers,
                                                s.max_iterations - iters,
                                                s.time_limit - (time.perf_counter() - t_start))
+        f_last = f
         iters += it
         accepted += acc
         reused += re
