@@ -20,11 +20,14 @@ exact arithmetic) at the optimum or proves the QP infeasible (p depends on W,
 ``(G d)_p ~ 0``, and no row can leave). The primal point ``x = C (-q - G_W' lambda)`` is
 formed when a row joins W, by a banded solve with the Cholesky factor of P.
 
-A step that drops a row costs O(|W|^2), one that adds a row O(|W|^2 + |W| nnz(g)^2 + n p
-+ nnz(A)) (p: the band of P); the set of a constrained smoothing QP holds a few to a few
-tens of rows. With a shared H = A C A' (every item has the same A) an added row costs
+A step that drops a row costs O(|W|^2), one that adds a row O(|W|^2 + |W| nnz(g) +
+nnz(g_p) n + n p + nnz(A)) (p: the band of P; the new column of M_W is G_W (C g_p), with
+C g_p a sum of nnz(g_p) contiguous rows of C). The set of a constrained smoothing QP
+holds a few to about 150 rows (a trajectory held along a road edge: one row per step). With a shared H = A C A' (every item has the same A) an added row costs
 O(|W|^2 + m |W|) instead: M_W's entries are H's, and A x is formed from H's rows
 (:func:`_shared_ax`); x is formed once at the end.
+
+Both triangular solves with L read its rows (contiguous); so does the new column.
 """
 
 from __future__ import annotations
@@ -77,24 +80,19 @@ def _grow(arr, cap):
 
 
 @numba.njit(cache=True, inline="always")
-def _pair_c(indptr, cols, a, r1, s1, r2, s2, C):
-    """g_1 C g_2 for the rows (r1, sign s1) and (r2, s2), from C's entries."""
-    acc = 0.0
-    for e in range(indptr[r1], indptr[r1 + 1]):
-        row = C[cols[e]]
-        inner = 0.0
-        for f in range(indptr[r2], indptr[r2 + 1]):
-            inner += a[f] * row[cols[f]]
-        acc += a[e] * inner
-    return s1 * s2 * acc
+def _axpy(coef, v, out):
+    """out += coef * v."""
+    for i in range(len(out)):
+        out[i] += coef * v[i]
 
 
 @numba.njit(cache=True, inline="always")
-def _pair(indptr, cols, a, r1, s1, r2, s2, C, H, shared):
-    """g_1 C g_2: H's entry where the batch shares A (H = A C A'), else from C's."""
-    if shared:
-        return s1 * s2 * H[r1, r2]
-    return _pair_c(indptr, cols, a, r1, s1, r2, s2, C)
+def _row_dot(indptr, cols, a, r, v):
+    """a_r . v."""
+    acc = 0.0
+    for e in range(indptr[r], indptr[r + 1]):
+        acc += a[e] * v[cols[e]]
+    return acc
 
 
 @numba.njit(cache=True, inline="always")
@@ -130,10 +128,10 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 tol_dual, dependence, max_iter, max_active):
     """One item; x [n] gets the answer. Returns (status, steps).
 
-    The entries of M_W come from C's entries (O(nnz(g_i) nnz(g_j)) each); the primal
+    The new column of M_W is G_W (C g_p), C g_p formed once per added row; the primal
     point is only formed when a row joins W (a banded solve with the factor Lb of P and
     one product with A), so a step that drops a row costs O(|W|^2) and one that adds a
-    row O(|W|^2 + |W| nnz(g)^2 + n p + nnz(A))."""
+    row O(|W|^2 + |W| nnz(g) + nnz(g_p) n + n p + nnz(A))."""
     n = len(q)
     m = len(indptr) - 1
     a = _item_values(const, slot, av)
@@ -155,6 +153,7 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
     status = -1
     _primal(q, indptr, cols, a, 0, wrow, wsign, lam, Lb, p, x, Ax)  # unconstrained optimum
     shared = H.shape[0] == m and m > 0
+    cgp = np.empty(n)  # C g_p
     Ax0 = Ax.copy() if shared else Ax
     while status < 0:
         # the most violated side not in W
@@ -183,9 +182,19 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
             L2 = np.empty((cap, cap))
             L2[:k, :k] = L[:k, :k]
             L = L2
-        gpcp = _pair(indptr, cols, a, prow, psign, prow, psign, C, H, shared)
-        for w in range(k):  # the new column of M_W: G_W C g_p
-            gcp[w] = _pair(indptr, cols, a, wrow[w], wsign[w], prow, psign, C, H, shared)
+        if shared:  # the new column of M_W, G_W C g_p: H's entries
+            gpcp = H[prow, prow]
+            for w in range(k):
+                gcp[w] = wsign[w] * psign * H[wrow[w], prow]
+        else:  # from C g_p, formed once (C's rows are contiguous; a pair per w would
+            # gather nnz(g)^2 scattered entries of C)
+            for i in range(n):
+                cgp[i] = 0.0
+            for e in range(indptr[prow], indptr[prow + 1]):
+                _axpy(psign * a[e], C[cols[e]], cgp)
+            gpcp = psign * _row_dot(indptr, cols, a, prow, cgp)
+            for w in range(k):
+                gcp[w] = wsign[w] * _row_dot(indptr, cols, a, wrow[w], cgp)
         viol = best  # g_p x - h_p, followed along the steps (g_p . d = (G d)_p)
         lam_p = 0.0
         while True:
@@ -199,11 +208,13 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 for t in range(i):
                     acc -= L[i, t] * y[t]
                 y[i] = acc / L[i, i]
-            for i in range(k - 1, -1, -1):
-                acc = y[i]
-                for t in range(i + 1, k):
-                    acc -= L[t, i] * r_w[t]
-                r_w[i] = acc / L[i, i]
+            for i in range(k):  # L' r = y by rows of L (contiguous), not its columns
+                r_w[i] = y[i]
+            for t in range(k - 1, -1, -1):
+                r_w[t] /= L[t, t]
+                rt = r_w[t]
+                for i in range(t):
+                    r_w[i] -= L[t, i] * rt
             # (G d)_p = g_p C g_p - (G_W C g_p)' M_W^-1 (G_W C g_p): the Schur complement
             gd_p = gpcp
             for i in range(k):
