@@ -146,8 +146,10 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
     y = np.empty(cap)
     gcp = np.empty(cap)
     L = np.empty((cap, cap))
-    inw_u = np.zeros(m, np.bool_)
-    inw_l = np.zeros(m, np.bool_)
+    # the bounds of the sides not in W (a side in W: +-inf), so the scan has no branch
+    # on membership
+    ub = u.copy()
+    lb = l.copy()
     k = 0
     steps = 0
     status = -1
@@ -159,16 +161,14 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
         # the most violated side not in W
         best = tolp
         prow = -1
-        psign = 1.0
         for r in range(m):
-            if not inw_u[r] and Ax[r] - u[r] > best:
-                best = Ax[r] - u[r]
+            v = max(Ax[r] - ub[r], lb[r] - Ax[r])
+            if v > best:
+                best = v
                 prow = r
-                psign = 1.0
-            if not inw_l[r] and l[r] - Ax[r] > best:
-                best = l[r] - Ax[r]
-                prow = r
-                psign = -1.0
+        psign = 1.0
+        if prow >= 0 and lb[prow] - Ax[prow] >= best:
+            psign = -1.0
         if prow < 0:
             status = OPTIMAL
             break
@@ -246,9 +246,9 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 wsign[k] = psign
                 lam[k] = lam_p
                 if psign > 0:
-                    inw_u[prow] = True
+                    ub[prow] = np.inf
                 else:
-                    inw_l[prow] = True
+                    lb[prow] = -np.inf
                 k += 1
                 if shared:
                     _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax)
@@ -257,9 +257,9 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 break
             # row kb leaves W (its multiplier reached 0); then p again
             if wsign[kb] > 0:
-                inw_u[wrow[kb]] = False
+                ub[wrow[kb]] = u[wrow[kb]]
             else:
-                inw_l[wrow[kb]] = False
+                lb[wrow[kb]] = l[wrow[kb]]
             _drop(L, k, kb)
             for w in range(kb, k - 1):
                 wrow[w] = wrow[w + 1]
