@@ -140,7 +140,7 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
     q = smoothing_q(J, w, b)
     _, _, _, _, a = constraint_pattern(F, sides)
     families = tuple(f for f in FAMILIES if f in families)
-    pattern, rows, road_csc = _family_pattern(F, sides, families)
+    pattern, _, road_csc = _family_pattern(F, sides, families)
     S = sides
     cosf = np.cos(np.pi / S)
     A_values = None
@@ -151,23 +151,33 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
         A_values[:, road_csc[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
         A_values[:, road_csc[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
     v0 = current[:, 2:]
-    speed0 = np.hypot(v0[:, 0], v0[:, 1])
-    tt = np.arange(1, F + 1)
-    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
-    h = np.maximum((speed_max * cosf)[:, None],
-                   np.where(np.isfinite(accel_max)[:, None],
-                            speed0[:, None] - acc_step[:, None] * tt, -np.inf))  # [B, F]
-    h = np.where(np.isfinite(speed_max)[:, None], h * dt, _FREE)
-    u_speed = np.repeat(h, S, axis=1)  # [B, F*S], t-major
-    u_acc = np.broadcast_to(np.where(np.isfinite(accel_max), acc_step * dt, _FREE)[:, None],
-                            (B, F * S)).copy()
-    # t = 1: p^1 - 2 p^0 + p^-1 = p^1 - v^0 dt (local frame)
-    u_acc[:, :S] += np.where(np.isfinite(accel_max)[:, None], (v0 @ a.T) * dt, 0.0)
-    rhs = ((road_point - current[:, None, :2]) * road_normal).sum(-1) + road_clearance[:, None]
-    l_road = np.where(road_on, rhs, -1.0)
+    lo, up = [], []  # the bounds of the families' row blocks, in FAMILIES order
+    if "speed" in families:
+        speed0 = np.hypot(v0[:, 0], v0[:, 1])
+        tt = np.arange(1, F + 1)
+        acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
+        h = np.maximum((speed_max * cosf)[:, None],
+                       np.where(np.isfinite(accel_max)[:, None],
+                                speed0[:, None] - acc_step[:, None] * tt, -np.inf))  # [B, F]
+        h = np.where(np.isfinite(speed_max)[:, None], h * dt, _FREE)
+        lo.append(np.full((B, F * S), -np.inf))
+        up.append(np.repeat(h, S, axis=1))  # [B, F*S], t-major
+    if "acceleration" in families:
+        acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
+        u_acc = np.broadcast_to(np.where(np.isfinite(accel_max), acc_step * dt, _FREE)[:, None],
+                                (B, F * S)).copy()
+        # t = 1: p^1 - 2 p^0 + p^-1 = p^1 - v^0 dt (local frame)
+        u_acc[:, :S] += np.where(np.isfinite(accel_max)[:, None], (v0 @ a.T) * dt, 0.0)
+        lo.append(np.full((B, F * S), -np.inf))
+        up.append(u_acc)
+    if "road_edge" in families:
+        rhs = ((road_point - current[:, None, :2]) * road_normal).sum(-1) \
+            + road_clearance[:, None]
+        lo.append(np.where(road_on, rhs, -1.0))
+        up.append(np.full((B, F), np.inf))
     m = pattern.shape[0]
-    l = np.concatenate([np.full((B, 2 * F * S), -np.inf), l_road], 1)[:, rows]
-    u = np.concatenate([u_speed, u_acc, np.full((B, F), np.inf)], 1)[:, rows]
+    l = np.concatenate(lo, 1) if lo else np.zeros((B, 0))
+    u = np.concatenate(up, 1) if up else np.zeros((B, 0))
     x0 = None
     if initial is not None:
         x0 = np.array(initial, float)

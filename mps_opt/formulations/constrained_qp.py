@@ -30,6 +30,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 
+import numba
 import numpy as np
 from pydantic import Field
 
@@ -184,7 +185,7 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
                                                  goals], 1))
     mult = np.bincount(inverse, minlength=len(rep))  # trajectories per distinct QP
     args = trajectory_limits(cfg, batch, history, history.scenario, rows=rep)
-    X0 = smoothed.reshape(-1, F, 4).astype(np.float64)[rep]
+    X0 = np.asarray(smoothed).reshape(-1, F, 4)[rep].astype(np.float64)  # the distinct only
     c, present = c[rep], present[rep]
     v = None
     if cfg.screen:
@@ -236,7 +237,7 @@ def distinct_rows(keys: np.ndarray):
         h = _row_hash(words)
         _, rep, inverse = np.unique(h, return_index=True, return_inverse=True)
         inverse = inverse.reshape(-1)
-        if (words == words[rep[inverse]]).all():
+        if _rows_equal(words, rep[inverse]):
             return rep, inverse
     view = keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
     _, rep, inverse = np.unique(view, return_index=True, return_inverse=True)
@@ -245,13 +246,34 @@ def distinct_rows(keys: np.ndarray):
 
 def _row_hash(words: np.ndarray) -> np.ndarray:
     """[B] uint64 hash of each row of words [B, D] (a multiply-xorshift mix per word)."""
-    h = np.full(len(words), np.uint64(0x9E3779B97F4A7C15))
-    with np.errstate(over="ignore"):
-        for d in range(words.shape[1]):
-            h ^= words[:, d]
+    out = np.empty(len(words), np.uint64)
+    _hash_pass(np.ascontiguousarray(words), out)
+    return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _hash_pass(words, out):
+    B, D = words.shape
+    for b in numba.prange(B):
+        h = np.uint64(0x9E3779B97F4A7C15)
+        for d in range(D):
+            h ^= words[b, d]
             h *= np.uint64(0xBF58476D1CE4E5B9)
             h ^= h >> np.uint64(31)
-    return h
+        out[b] = h
+
+
+@numba.njit(cache=True)
+def _rows_equal(words, other) -> bool:
+    """Whether every row b of words [B, D] equals row other[b]."""
+    B, D = words.shape
+    for b in range(B):
+        o = other[b]
+        if o != b:
+            for d in range(D):
+                if words[b, d] != words[o, d]:
+                    return False
+    return True
 
 
 def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, sub, dt, F):
