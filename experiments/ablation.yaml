@@ -5,10 +5,12 @@
 #
 # Rows: per proposal model, no refinement (one candidate uniformly at random, the paper's
 # "+RAND" row) and the paper's two_step; with lane-graph proposals also two_step solved by
-# Gauss-Newton (same optimum, different cost) and the joint formulations scp and nlp.
-# constrained_qp, and scp / nlp with the other proposal models, cost too much to run on
-# every scene of a 2-core machine: they are in ablation_extra.yaml (the small scenes).
-# One worker on a 2-core machine: about 4.5 hours (scp 78 min, nlp 169 min; RESULTS.md).
+# Gauss-Newton (same optimum, different cost), constrained_qp (hard speed, acceleration
+# and road-edge limits; the compiled active set) and the joint formulations scp and nlp.
+# scp / nlp with the other proposal models and constrained_qp's other QP backends are in
+# ablation_extra.yaml (the small scenes).
+# One worker on a 2-core machine: about 4.5 hours (scp 78 min, nlp 169 min; RESULTS.md),
+# plus 21 minutes for constrained_qp (measured under load).
 # Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
 # every 10 steps (1 Hz). ${shared} is --shared DIR or $MPS_OPT_SHARED.
 # To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
@@ -39,6 +41,10 @@ cells:
   - name: two_step-gauss_newton-lane_graph
     formulation: two_step
     solver: gauss_newton
+    proposal: lane_graph
+  - name: constrained_qp-active_set-lane_graph
+    formulation: constrained_qp
+    solver: active_set
     proposal: lane_graph
   - name: scp-lane_graph
     formulation: scp

@@ -1,13 +1,16 @@
-# The rest of the ablation: the cells that cost too much to run on every scene of a
-# 2-core machine (constrained_qp solves about a third of all K x J x N trajectories as
-# QPs: about 110 s per replan call on the 50-agent scene), on the six smallest real
-# scenes (GPUDrive JSON, 9-16 sim agents), with their own baselines:
+# The rest of the ablation, on the six smallest real scenes (GPUDrive JSON, 9-16 sim
+# agents), with their own baselines: constrained_qp by three QP backends that reach the
+# same optima (the compiled active set, Clarabel and the compiled interior point) and with
+# noisy constant-velocity proposals, and the joint formulations with those proposals.
 #
 #   mps-opt sweep experiments/ablation_extra.yaml --out runs/ablation_extra
 #
-# constrained_qp with OSQP reaches the same optimum about 6x slower than Clarabel
-# (`mps-opt bench solvers`); it is left out here for time. Same settings as
-# ablation.yaml: 32 rollouts x 80 steps, J = 60, horizon 80, replanning every 10 steps.
+# constrained_qp with Clarabel or batched_ipm costs minutes per scene even here (RESULTS.md
+# Table 2), so those cells stay off the 13-scene grid; with noisy constant-velocity
+# proposals nearly every trajectory is distinct and breaks a limit, so even the active set
+# takes about 2 minutes per small scene. OSQP reaches the same optimum about 6x slower than
+# Clarabel (`mps-opt bench solvers`) and is left out. Same settings as ablation.yaml:
+# 32 rollouts x 80 steps, J = 60, horizon 80, replanning every 10 steps.
 name: ablation_extra
 scenarios:
   - ${shared}/data/womd/json/gpudrive_tfrecord-00000-of-00150_2a173b334be3d32c.json
@@ -40,6 +43,10 @@ cells:
     formulation: constrained_qp
     solver: clarabel
     proposal: lane_graph
+  - name: constrained_qp-active_set-lane_graph
+    formulation: constrained_qp
+    solver: active_set
+    proposal: lane_graph
   - name: constrained_qp-batched_ipm-lane_graph
     formulation: constrained_qp
     solver: batched_ipm
@@ -55,9 +62,9 @@ cells:
     solver: closed_form
     proposal: constant_velocity
     set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
-  - name: constrained_qp-clarabel-constant_velocity
+  - name: constrained_qp-active_set-constant_velocity
     formulation: constrained_qp
-    solver: clarabel
+    solver: active_set
     proposal: constant_velocity
     set: {proposal.options.speed_noise: 1.0, proposal.options.heading_noise: 0.1}
   - name: scp-constant_velocity
