@@ -1,12 +1,13 @@
 # The rest of the ablation, on the six smallest real scenes (GPUDrive JSON, 9-16 sim
-# agents), with their own baselines: constrained_qp by three QP backends that reach the
-# same optima (the compiled active set, Clarabel and the compiled interior point) and with
-# noisy constant-velocity proposals, and the joint formulations with those proposals.
+# agents), with their own baselines: constrained_qp by two QP backends that reach the
+# same optima (the compiled active set and Clarabel) and with noisy constant-velocity
+# proposals, and the joint formulations with those proposals.
 #
 #   mps-opt sweep experiments/ablation_extra.yaml --out runs/ablation_extra
 #
-# constrained_qp with Clarabel or batched_ipm costs minutes per scene even here (RESULTS.md
-# Table 2), so those cells stay off the 13-scene grid; with noisy constant-velocity
+# constrained_qp with Clarabel costs minutes per scene even here (RESULTS.md Table 2), so
+# that cell stays off the 13-scene grid (batched_ipm, 4x Clarabel's time here, is left
+# out; tests/solvers checks its agreement); with noisy constant-velocity
 # proposals nearly every trajectory is distinct and breaks a limit, so even the active set
 # takes about 2 minutes per small scene. OSQP reaches the same optimum about 6x slower than
 # Clarabel (`mps-opt bench solvers`) and is left out. Same settings as ablation.yaml:
@@ -46,10 +47,6 @@ cells:
   - name: constrained_qp-active_set-lane_graph
     formulation: constrained_qp
     solver: active_set
-    proposal: lane_graph
-  - name: constrained_qp-batched_ipm-lane_graph
-    formulation: constrained_qp
-    solver: batched_ipm
     proposal: lane_graph
   # --- noisy constant-velocity proposals ---
   - name: no_refinement-constant_velocity
