@@ -35,7 +35,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from mps_opt.solvers._ipm_kernel import (_a_mult, _band_mult, _band_solve, _bound_scale,
+from mps_opt.solvers._ipm_kernel import (_a_mult, _band_mult, _bound_scale,
                                          _item_values)
 
 OPTIMAL, MAX_ITERATIONS, NUMERICAL_ERROR, INFEASIBLE = 0, 1, 2, 3
@@ -111,7 +111,26 @@ def _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax):
 
 
 @numba.njit(cache=True, inline="always")
-def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
+def _band_solve_inv(ab, dinv, p, n, y):
+    """Solve L L' x = y in place (L the band factor of ``_band_cholesky``, dinv [n] 1 / its
+    diagonal: products, not divisions, on the recurrence's critical path)."""
+    pw = p + 1
+    for j in range(n):
+        yj = y[j] * dinv[j]
+        y[j] = yj
+        top = min(p, n - 1 - j)
+        for k in range(1, top + 1):
+            y[j + k] -= ab[j * pw + k] * yj
+    for j in range(n - 1, -1, -1):
+        acc = y[j]
+        top = min(p, n - 1 - j)
+        for k in range(1, top + 1):
+            acc -= ab[j * pw + k] * y[j + k]
+        y[j] = acc * dinv[j]
+
+
+@numba.njit(cache=True, inline="always")
+def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, dinv, p, x, Ax):
     """x = C (-q - G_W' lambda) (a banded solve) and Ax = A x: the primal point of the
     multipliers, exact (no drift from accumulated steps)."""
     n = len(q)
@@ -119,7 +138,7 @@ def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax):
         x[i] = -q[i]
     for w in range(k):
         _add_row(indptr, cols, a, wrow[w], -wsign[w] * lam[w], x)
-    _band_solve(Lb, p, n, x)
+    _band_solve_inv(Lb, dinv, p, n, x)
     _a_mult(indptr, cols, a, x, Ax)
 
 
@@ -137,6 +156,9 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
     a = _item_values(const, slot, av)
     tolp = tol_feas * _bound_scale(l, u)
     Ax = np.empty(m)
+    dinv = np.empty(n)
+    for j in range(n):
+        dinv[j] = 1.0 / Lb[j * (p + 1)]
     limit = min(max_active, n)
     cap = min(limit, 32)  # grown by doubling: most sets are small
     wrow = np.empty(cap, np.int64)
@@ -153,7 +175,7 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
     k = 0
     steps = 0
     status = -1
-    _primal(q, indptr, cols, a, 0, wrow, wsign, lam, Lb, p, x, Ax)  # unconstrained optimum
+    _primal(q, indptr, cols, a, 0, wrow, wsign, lam, Lb, dinv, p, x, Ax)  # unconstrained optimum
     shared = H.shape[0] == m and m > 0
     cgp = np.empty(n)  # C g_p
     Ax0 = Ax.copy() if shared else Ax
@@ -253,7 +275,7 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 if shared:
                     _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax)
                 else:
-                    _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
+                    _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, dinv, p, x, Ax)
                 break
             # row kb leaves W (its multiplier reached 0); then p again
             if wsign[kb] > 0:
@@ -273,7 +295,7 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
         # joining it; with a shared H they are formed here, exactly), so only G' lambda
         # is new here.
         if shared:
-            _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, p, x, Ax)
+            _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, dinv, p, x, Ax)
         gl = np.zeros(n)
         lmax = 0.0
         lmin = 0.0
