@@ -151,11 +151,11 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
         A_values[:, road_csc[:, 0]] = np.where(road_on, road_normal[..., 0], 0.0)
         A_values[:, road_csc[:, 1]] = np.where(road_on, road_normal[..., 1], 0.0)
     v0 = current[:, 2:]
+    acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
     lo, up = [], []  # the bounds of the families' row blocks, in FAMILIES order
     if "speed" in families:
         speed0 = np.hypot(v0[:, 0], v0[:, 1])
         tt = np.arange(1, F + 1)
-        acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
         h = np.maximum((speed_max * cosf)[:, None],
                        np.where(np.isfinite(accel_max)[:, None],
                                 speed0[:, None] - acc_step[:, None] * tt, -np.inf))  # [B, F]
@@ -163,7 +163,6 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
         lo.append(np.full((B, F * S), -np.inf))
         up.append(np.repeat(h, S, axis=1))  # [B, F*S], t-major
     if "acceleration" in families:
-        acc_step = np.where(np.isfinite(accel_max), accel_max, 0.0) * dt * cosf  # [B]
         u_acc = np.broadcast_to(np.where(np.isfinite(accel_max), acc_step * dt, _FREE)[:, None],
                                 (B, F * S)).copy()
         # t = 1: p^1 - 2 p^0 + p^-1 = p^1 - v^0 dt (local frame)

@@ -23,9 +23,10 @@ formed when a row joins W, by a banded solve with the Cholesky factor of P.
 A step that drops a row costs O(|W|^2), one that adds a row O(|W|^2 + |W| nnz(g) +
 nnz(g_p) n + n p + nnz(A)) (p: the band of P; the new column of M_W is G_W (C g_p), with
 C g_p a sum of nnz(g_p) contiguous rows of C). The set of a constrained smoothing QP
-holds a few to about 150 rows (a trajectory held along a road edge: one row per step). With a shared H = A C A' (every item has the same A) an added row costs
-O(|W|^2 + m |W|) instead: M_W's entries are H's, and A x is formed from H's rows
-(:func:`_shared_ax`); x is formed once at the end.
+holds a few to about 150 rows (a trajectory held along a road edge: one row per step).
+With a shared H = A C A' (every item has the same A) an added row costs O(|W|^2 + m |W|)
+instead: M_W's entries are H's, and A x is formed from H's rows (:func:`_shared_ax`); x
+is formed once at the end.
 
 Both triangular solves with L read its rows (contiguous); so does the new column.
 """

@@ -34,9 +34,9 @@ relaxed pass of ``constrained_qp``: acceleration rows only) and m <= ``shared_ro
 the batch shares ``H = A C A'`` [m, m] (computed once and kept for the next call with
 the same A and P): the entries of ``G_W C G_W'`` are H's, and A x after a step is
 ``A x0 - H_W lambda_W``, O(m |W|) in vector loops instead of a banded solve and a sparse
-product, which on these sizes are bound by latency (measured on the bundled scene's
-relaxed QPs: 0.54 instead of 1.1 ms per QP, answers within 2e-11). x itself is formed
-once, exactly, for the KKT check. ``extras["shared_h"]`` says whether a batch used it.
+product, which on these sizes are bound by latency (the README's benchmark section,
+"The compiled scorer, and every formulation side by side", has the measured effect). x
+itself is formed once, exactly, for the KKT check. ``extras["shared_h"]`` says whether a batch used it.
 
 Not handled here (the whole call goes to the fallback, its backend reported as
 ``active_set-><fallback>``): per-item P values, a P that is not positive definite or a
@@ -104,10 +104,10 @@ def _shared_h(qp: QuadraticProgram, pat, C: np.ndarray, Lb: np.ndarray, cfg) -> 
     m = qp.num_constraints
     if m > cfg.shared_rows:
         return np.zeros((0, 0))
-    A = sp.csr_matrix((pat.const, pat.cols, pat.indptr), shape=(m, qp.num_variables))
     key = (pat.indptr.tobytes(), pat.cols.tobytes(), pat.const.tobytes(), Lb.tobytes())
     H = _SHARED.get(key)
     if H is None:
+        A = sp.csr_matrix((pat.const, pat.cols, pat.indptr), shape=(m, qp.num_variables))
         AC = np.asarray(A @ C)
         H = np.ascontiguousarray(A @ AC.T)
         H = 0.5 * (H + H.T)
