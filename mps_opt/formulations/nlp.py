@@ -12,10 +12,22 @@ near them at the warm start; the others keep their smoothing optimum (exact: wit
 f_O / f_C terms an agent's optimum is its smoothing optimum). A solve that fails, or
 whose refined energy is higher than the warm start's, keeps the two_step states
 (fallback) and counts its status.
+
+The objective is a sum over agents (smoothing, f_O) and over pairs (f_C), so agents
+that share no pair, directly or through others, are independent problems. With
+``split_components`` (the default) each group of agents linked by pairs is its own NLP
+and the agents without a pair share one more (:func:`agent_groups`): the same
+stationarity conditions as the one joint NLP, but each group stops when it has
+converged instead of iterating until the slowest one has, and the factorizations are
+smaller. On the bundled scene (K = 2, lane_graph) a candidate's NLP had 8-16 groups;
+the largest held 14-36 of ~48 agents. A group whose solve fails keeps its warm start
+(the others keep their answers); the candidate reports the first failing group's
+status, or the best status when none failed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import numpy as np
@@ -39,6 +51,38 @@ class NLPConfig(FormulationConfig):
     # an NLP stopped by max_iter / max_cpu_time: its iterate is used (when it does not
     # raise the exact energy), or the candidate falls back to its smoothed warm start
     on_max_iterations: Literal["use", "fallback"] = "use"
+    # one NLP per group of agents linked by collision pairs (exact: the objective is
+    # separable over the groups), else one NLP for the whole candidate
+    split_components: bool = True
+
+
+def agent_groups(nlp: TrajectoryNLP) -> list[np.ndarray]:
+    """[N] bool masks, one per connected group of the agents with ``valid`` set under
+    the pairs (largest first), then one mask for every valid agent without a pair (a
+    pair-free agent's objective involves no other agent)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    valid = np.asarray(nlp.valid, bool)
+    N = len(valid)
+    pairs = np.asarray(nlp.pairs, np.int64).reshape(-1, 3)
+    paired = np.zeros(N, bool)
+    paired[pairs[:, 0]] = paired[pairs[:, 1]] = True
+    paired &= valid
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(N, N))
+    _, label = connected_components(graph, directed=False)
+    labels, sizes = np.unique(label[paired], return_counts=True)
+    groups = [paired & (label == c) for c in labels[np.argsort(-sizes, kind="stable")]]
+    if (valid & ~paired).any():
+        groups.append(valid & ~paired)
+    return groups
+
+
+def _group_nlp(nlp: TrajectoryNLP, mask: np.ndarray) -> TrajectoryNLP:
+    """The NLP of the agents ``mask`` (a union of groups of :func:`agent_groups`)."""
+    pairs = np.asarray(nlp.pairs, np.int64).reshape(-1, 3)
+    return dataclasses.replace(nlp, valid=np.asarray(nlp.valid, bool) & mask,
+                               pairs=pairs[mask[pairs[:, 0]]])
 
 
 def candidate_nlp(cfg: NLPConfig, batch, scenario, scorer, X0, k: int, j: int) -> TrajectoryNLP:
@@ -79,8 +123,6 @@ def candidate_nlp(cfg: NLPConfig, batch, scenario, scorer, X0, k: int, j: int) -
 
 def _one(batch, k):
     """The batch restricted to rollout k and one candidate (for the heading helper)."""
-    import dataclasses
-
     return dataclasses.replace(batch, current=batch.current[k:k + 1],
                                heading0=batch.heading0[k:k + 1],
                                present=batch.present[k:k + 1],
@@ -108,14 +150,7 @@ class NLP:
 
         def one(batch, X0, k, j):
             nlp = candidate_nlp(cfg, batch, history.scenario, scorer, X0, k, j)
-            res = self.backend.solve(nlp, max_cpu_time=cfg.max_cpu_time)
-            X = np.asarray(res.solution)
-            stopped = res.status in (SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT)
-            usable = (res.status in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
-                      or (stopped and cfg.on_max_iterations == "use")) and np.isfinite(X).all()
-            info = {"iterations": res.iterations, "seconds": res.seconds,
-                    "status": res.status.value, **{k2: v for k2, v in res.extras.items()
-                                                   if isinstance(v, (int, float))}}
+            X, status, iterations, usable, info = self._solve_groups(nlp, X0)
             if usable:  # never worse than the warm start on the exact energies
                 # warm start and solution scored as two candidates of one batch (one
                 # scorer call; candidates are scored independently)
@@ -124,15 +159,61 @@ class NLP:
                 usable = bool(e1 <= e0)
                 info.update(energy_start=float(e0), energy=float(e1))
             info["fallback"] = not usable
-            return (X if usable else X0), res.status, res.iterations, info
+            return (X if usable else X0), status, iterations, info
 
         return refine_jointly(self, history, proposals, rng, one)
+
+    def _usable(self, res) -> bool:
+        stopped = res.status in (SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT)
+        return (res.status in (SolveStatus.OPTIMAL, SolveStatus.OPTIMAL_INACCURATE)
+                or (stopped and self.config.on_max_iterations == "use")) \
+            and np.isfinite(np.asarray(res.solution)).all()
+
+    def _solve_groups(self, nlp: TrajectoryNLP, X0: np.ndarray):
+        """(states [N, F, 4], status, iterations, usable, info) of the candidate's NLP,
+        solved whole or per group of :func:`agent_groups` (see the module docstring).
+        The candidate's ``max_cpu_time`` is shared: each group gets what the groups
+        before it left (a group left with none is not solved and keeps its warm start,
+        status TIME_LIMIT)."""
+        cfg = self.config
+        groups = agent_groups(nlp) if cfg.split_components else []
+        if len(groups) <= 1:
+            res = self.backend.solve(nlp, max_cpu_time=cfg.max_cpu_time)
+            info = {"iterations": res.iterations, "seconds": res.seconds,
+                    "status": res.status.value, **{k: v for k, v in res.extras.items()
+                                                   if isinstance(v, (int, float))}}
+            return np.asarray(res.solution), res.status, res.iterations, self._usable(res), info
+        X = np.array(X0, dtype=np.float64)
+        statuses, iterations, seconds, failed = [], 0, 0.0, 0
+        sums: dict = {}
+        for mask in groups:
+            left = cfg.max_cpu_time - seconds
+            if left <= 0:
+                statuses.append(SolveStatus.TIME_LIMIT)
+                failed += 1
+                continue
+            res = self.backend.solve(_group_nlp(nlp, mask), max_cpu_time=left)
+            statuses.append(res.status)
+            iterations = max(iterations, res.iterations)
+            seconds += res.seconds
+            for k, v in res.extras.items():
+                if isinstance(v, (int, float)):
+                    sums[k] = sums.get(k, 0) + v
+            if self._usable(res):
+                X[mask] = np.asarray(res.solution)[mask]
+            else:
+                failed += 1
+        bad = [s for s in statuses if s != SolveStatus.OPTIMAL]
+        usable = [s for s in bad if s == SolveStatus.OPTIMAL_INACCURATE]
+        status = next((s for s in bad if s != SolveStatus.OPTIMAL_INACCURATE),
+                      usable[0] if usable else SolveStatus.OPTIMAL)
+        info = {"iterations": iterations, "seconds": seconds, "status": status.value,
+                **sums, "groups": len(groups), "groups_failed": failed}
+        return X, status, iterations, failed < len(groups), info
 
 
 def _sub(batch, k, j):
     """The batch restricted to rollout k and candidate j, twice (J = 2)."""
-    import dataclasses
-
     jj = [j, j]
     return dataclasses.replace(_one(batch, k), anchors=batch.anchors[k:k + 1, jj],
                                goals=batch.goals[k:k + 1, jj],
