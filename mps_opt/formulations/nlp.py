@@ -173,8 +173,8 @@ class NLP:
         """(states [N, F, 4], status, iterations, usable, info) of the candidate's NLP,
         solved whole or per group of :func:`agent_groups` (see the module docstring).
         The candidate's ``max_cpu_time`` is shared: each group gets what the groups
-        before it left (a group left with none is not solved and keeps its warm start,
-        status TIME_LIMIT)."""
+        before it left, counted in their solves' (wall) seconds; a group left with none
+        is not solved and keeps its warm start, status TIME_LIMIT."""
         cfg = self.config
         groups = agent_groups(nlp) if cfg.split_components else []
         if len(groups) <= 1:
@@ -203,10 +203,11 @@ class NLP:
                 X[mask] = np.asarray(res.solution)[mask]
             else:
                 failed += 1
-        bad = [s for s in statuses if s != SolveStatus.OPTIMAL]
-        usable = [s for s in bad if s == SolveStatus.OPTIMAL_INACCURATE]
-        status = next((s for s in bad if s != SolveStatus.OPTIMAL_INACCURATE),
-                      usable[0] if usable else SolveStatus.OPTIMAL)
+        # the first status that is neither optimal nor inaccurate, else the worse of those
+        status = next((s for s in statuses if s not in (SolveStatus.OPTIMAL,
+                                                        SolveStatus.OPTIMAL_INACCURATE)),
+                      SolveStatus.OPTIMAL_INACCURATE
+                      if SolveStatus.OPTIMAL_INACCURATE in statuses else SolveStatus.OPTIMAL)
         info = {"iterations": iterations, "seconds": seconds, "status": status.value,
                 **sums, "groups": len(groups), "groups_failed": failed}
         return X, status, iterations, failed < len(groups), info

@@ -83,3 +83,39 @@ def test_unsplit_config_solves_one_nlp(real_candidate):
     assert "groups" not in info and usable and status == SolveStatus.OPTIMAL
     joint = form1.backend.solve(nlp, max_cpu_time=form1.config.max_cpu_time)
     np.testing.assert_array_equal(X, np.asarray(joint.solution))
+
+
+
+class _Fails:
+    """The ipopt backend, except that every NLP holding one of ``agents`` fails (a
+    status, the warm start as its solution)."""
+
+    def __init__(self, inner, agents):
+        self.inner, self.agents, self.config = inner, np.asarray(agents), inner.config
+
+    def solve(self, nlp, **kw):
+        from mps_opt.problems import SolveResult
+
+        if np.asarray(nlp.valid, bool)[self.agents].any():
+            return SolveResult(np.array(nlp.initial, float), SolveStatus.NUMERICAL_ERROR, 3,
+                               0.01, "failing")
+        return self.inner.solve(nlp, **kw)
+
+
+def test_a_failed_group_keeps_its_warm_start_and_the_others_their_answers(real_candidate):
+    form, nlp, X0 = real_candidate
+    groups = agent_groups(nlp)
+    big = groups[0]
+    failing = build_formulation(NLPConfig(temperature=0.0))
+    failing.backend = _Fails(form.backend, np.flatnonzero(big)[:1])
+    X, status, _, usable, info = failing._solve_groups(nlp, X0)
+    assert status == SolveStatus.NUMERICAL_ERROR and usable
+    assert info["groups_failed"] == 1 and info["groups"] == len(groups)
+    np.testing.assert_array_equal(X[big], X0[big])
+    moved = np.abs(X - X0).max(axis=(1, 2)) > 1e-6
+    assert moved[~big].any()
+    # every group failing: nothing usable, so the candidate falls back
+    failing.backend = _Fails(form.backend, np.arange(len(big)))
+    _, status, _, usable, info = failing._solve_groups(nlp, X0)
+    assert status == SolveStatus.NUMERICAL_ERROR and not usable
+    assert info["groups_failed"] == len(groups)
