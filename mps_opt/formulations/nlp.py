@@ -1,6 +1,6 @@
 """``nlp``: the whole factor graph of a candidate (f_M, f_G, f_L, f_A, f_O, f_C of every
-agent) as one CasADi NLP solved by IPOPT, warm-started at the smoothed (two_step)
-proposal. The paper's max over points is the log-mean-exp smooth maximum (see
+agent) as CasADi NLPs solved by IPOPT (one per independent group of agents, see below),
+warm-started at the smoothed (two_step) proposal. The paper's max over points is the log-mean-exp smooth maximum (see
 :mod:`mps_opt.factors.symbolic`); headings of fields and boxes are held at the warm
 start.
 

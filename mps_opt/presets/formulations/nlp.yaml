@@ -1,5 +1,6 @@
-# The whole factor graph of a candidate as one CasADi NLP (IPOPT), warm-started at the
-# smoothed proposal; max over points -> log-mean-exp smooth maximum (tau below).
+# The whole factor graph of a candidate as CasADi NLPs (IPOPT), one per group of agents
+# linked by collision pairs, warm-started at the smoothed proposal; max over points ->
+# log-mean-exp smooth maximum (tau below).
 # Refines the best refine_top candidates after two_step scoring, then softmin among them.
 # Shared settings (factor weights, fields, temperature, scoring threads) come from the
 # one base, FormulationConfig in mps_opt/formulations/base.py (the paper's values);
@@ -12,3 +13,4 @@ smooth_max_temperature: 0.05
 pair_buffer: 2.0       # m added to the reach of pairs / edge points chosen at the warm start
 max_cpu_time: 10.0     # s per candidate
 on_max_iterations: use  # a solve stopped by max_iter / max_cpu_time: its iterate is used, or "fallback"
+split_components: true  # one NLP per group of agents linked by pairs (separable objective); false: one NLP
