@@ -58,9 +58,13 @@ def test_rollouts_are_pinned(formulation, solver, proposal):
     got = run_cell(formulation, solver, proposal)
     want = pinned[key(formulation, solver, proposal)]
     assert got.shape == want.shape
-    # Same code on the same machine gives the same bits; the tolerance only absorbs
-    # reassociated floating-point sums (1e-9 m after 20 closed-loop steps).
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-7)
+    # Same code on the same machine gives the same bits. Another processor does not: on
+    # an AMD EPYC (AVX2) the file written on an Intel Xeon differed by up to 1.9e-6 m
+    # (gauss_newton, a few of 1800 values at |x| ~ 2650 m: reassociated sums amplified by
+    # an iterative solver's stopping test over 20 closed-loop steps). 1e-5 m absorbs that
+    # and still fails on any behavioural change seen so far (the smallest, OSQP warm
+    # starts in scp, moved the rollouts by 7.2e-4 m).
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
 
 
 if __name__ == "__main__":
