@@ -29,7 +29,8 @@ with the agents and sparsity pattern of the previous round's is solved by updati
 round's solver object (warm started), not by a new set-up. The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
-at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` (TIME_LIMIT). The result
+at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
+CPU, not wall, time: see ``limit_clock``). The result
 is the last accepted iterate, so the merit never increases; a candidate whose QPs all
 failed keeps the smoothed (two_step) states and reports the backend's status.
 """
@@ -64,7 +65,7 @@ class SCPSettings(_Strict):
     trust_min: float = Field(0.02, gt=0)
     trust_max: float = Field(3.0, gt=0)
     max_iterations: int = Field(15, ge=1)  # QPs per candidate
-    time_limit: float = Field(10.0, gt=0)  # s per candidate
+    time_limit: float = Field(10.0, gt=0)  # CPU s per candidate (limit_clock)
     accept_ratio: float = Field(0.1, gt=0, lt=1)
     tolerance: float = Field(1e-2, gt=0)  # stop: predicted decrease < tol * (1 + merit)
     slack_quadratic: float = Field(1e-2, ge=0)  # slack cost's quadratic part (keeps the QP strictly convex)
@@ -387,6 +388,8 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     """
     t_start = time.perf_counter()
     s = settings
+    clock = limit_clock(s.qp_threads)
+    c_start = clock()
     X = np.array(X0, dtype=np.float64)
     fixed = scene.heading is not None
     iters = accepted = reused = 0
@@ -411,7 +414,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             break
         X, status, it, acc, f, v, re = _rounds(X, sc, weights, s, solvers,
                                                s.max_iterations - iters,
-                                               s.time_limit - (time.perf_counter() - t_start))
+                                               s.time_limit - (clock() - c_start))
         f_last = f
         iters += it
         accepted += acc
@@ -427,6 +430,19 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
         X = np.array(X0, dtype=np.float64)  # the two_step result
     return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start,
                       reused)
+
+
+def limit_clock(qp_threads: int):
+    """The clock that ``time_limit`` is counted on: CPU seconds, not wall seconds.
+
+    A wall-clock limit cuts more candidates the more the machine is loaded: the 84-agent
+    scene's scp cell, rerun with two sweep workers and a test suite on two cores, ran 1.7x
+    longer and stopped 191 of its 256 candidates by the limit instead of 7, so the
+    metrics moved with the load. CPU time is what this candidate's own work used. With
+    one QP thread the QPs run in the calling thread, whose CPU time is counted (other
+    threads of a process, e.g. a pool scoring beside it, do not count); with a pool of
+    ``qp_threads`` the whole process's CPU time is."""
+    return time.thread_time if qp_threads <= 1 else time.process_time
 
 
 _POOLS: dict = {}
@@ -476,8 +492,10 @@ def _solve_all(solvers: list, qps, threads: int):
 def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations: int,
             time_limit: float):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
-    QPs, accepted steps, merit, violation, QPs solved by an updated solver)."""
-    t_start = time.perf_counter()
+    QPs, accepted steps, merit, violation, QPs solved by an updated solver).
+    time_limit: CPU seconds on ``limit_clock``."""
+    clock = limit_clock(s.qp_threads)
+    c_start = clock()
     F = X.shape[1]
     q_smooth = smoothing_linear_terms(scene, weights)
     f, v = merit(X, scene, weights, s)
@@ -488,7 +506,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         if iters >= max_iterations:
             status = SolveStatus.MAX_ITERATIONS
             break
-        if time.perf_counter() - t_start > time_limit:
+        if clock() - c_start > time_limit:
             status = SolveStatus.TIME_LIMIT
             break
         pairs, road, excluded = _rows(X, scene, s, radius)

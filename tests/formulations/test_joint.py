@@ -354,3 +354,41 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
             assert out.merit - f_end <= tol(f_end)
             ended_early += 1
     assert ended_early > 0
+
+
+class _Waiting(_PlainSolves):
+    """osqp solves that also pass ``wait`` seconds of wall time, idle (``busy``: spent
+    computing instead), as a loaded machine or a slow QP would."""
+
+    def __init__(self, wait: float, busy: bool = False):
+        super().__init__()
+        self.wait, self.busy, self.calls = wait, busy, 0
+
+    def solve(self, problem, **kw):
+        import time
+
+        self.calls += 1
+        if self.busy:
+            end = time.thread_time() + self.wait
+            while time.thread_time() < end:
+                pass
+        else:
+            time.sleep(self.wait)
+        return super().solve(problem, **kw)
+
+
+def test_scp_time_limit_counts_cpu_seconds_not_wall_seconds():
+    # the limit is the candidate's own CPU time: idle wall time (a loaded machine) never
+    # cuts a candidate, CPU time spent in its QPs does
+    sc, hist, props = _collision_scene()
+
+    def run(backend):
+        form = build_formulation(SCPConfig(temperature=0.0, time_limit=0.5))
+        form.backend = backend
+        out = form.refine(hist, props, np.random.default_rng(0))
+        return out.info["candidates"][0], backend.calls
+
+    idle, calls = run(_Waiting(0.6))
+    assert calls > 1 and idle["status"] == "optimal"  # > 0.6 s of wall time per QP
+    busy, calls = run(_Waiting(0.6, busy=True))
+    assert calls == 1 and busy["status"] == "time_limit"

@@ -20,7 +20,7 @@ trust_min: 0.02
 trust_max: 3.0
 max_iterations: 15     # QPs per candidate
 heading_rounds: 3      # SCP rounds with box headings refreshed from the velocities
-time_limit: 10.0       # s per candidate
+time_limit: 10.0       # CPU s per candidate (CPU, not wall: a loaded machine cuts the same candidates)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 accept_ratio: 0.1
