@@ -28,6 +28,7 @@ status, or the best status when none failed.
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Literal
 
 import numpy as np
@@ -47,7 +48,7 @@ class NLPConfig(FormulationConfig):
     refine_top: int = Field(1, ge=1)
     smooth_max_temperature: float = Field(0.05, gt=0)
     pair_buffer: float = Field(2.0, ge=0)  # m added to the pair / edge-point reach
-    max_cpu_time: float = Field(10.0, gt=0)  # s per candidate (IPOPT max_cpu_time)
+    max_cpu_time: float = Field(10.0, gt=0)  # CPU s per candidate (IPOPT max_cpu_time)
     # an NLP stopped by max_iter / max_cpu_time: its iterate is used (when it does not
     # raise the exact energy), or the candidate falls back to its smoothed warm start
     on_max_iterations: Literal["use", "fallback"] = "use"
@@ -173,8 +174,10 @@ class NLP:
         """(states [N, F, 4], status, iterations, usable, info) of the candidate's NLP,
         solved whole or per group of :func:`agent_groups` (see the module docstring).
         The candidate's ``max_cpu_time`` is shared: each group gets what the groups
-        before it left, counted in their solves' (wall) seconds; a group left with none
-        is not solved and keeps its warm start, status TIME_LIMIT."""
+        before it left, counted in the CPU seconds of this process that their solves
+        took (IPOPT's own ``max_cpu_time`` is process CPU time too; wall seconds would
+        cut more groups the more the machine is loaded); a group left with none is not
+        solved and keeps its warm start, status TIME_LIMIT."""
         cfg = self.config
         groups = agent_groups(nlp) if cfg.split_components else []
         if len(groups) <= 1:
@@ -184,15 +187,17 @@ class NLP:
                                                    if isinstance(v, (int, float))}}
             return np.asarray(res.solution), res.status, res.iterations, self._usable(res), info
         X = np.array(X0, dtype=np.float64)
-        statuses, iterations, seconds, failed = [], 0, 0.0, 0
+        statuses, iterations, seconds, cpu, failed = [], 0, 0.0, 0.0, 0
         sums: dict = {}
         for mask in groups:
-            left = cfg.max_cpu_time - seconds
+            left = cfg.max_cpu_time - cpu
             if left <= 0:
                 statuses.append(SolveStatus.TIME_LIMIT)
                 failed += 1
                 continue
+            c0 = time.process_time()
             res = self.backend.solve(_group_nlp(nlp, mask), max_cpu_time=left)
+            cpu += time.process_time() - c0
             statuses.append(res.status)
             iterations = max(iterations, res.iterations)
             seconds += res.seconds

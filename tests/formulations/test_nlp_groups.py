@@ -119,3 +119,38 @@ def test_a_failed_group_keeps_its_warm_start_and_the_others_their_answers(real_c
     _, status, _, usable, info = failing._solve_groups(nlp, X0)
     assert status == SolveStatus.NUMERICAL_ERROR and not usable
     assert info["groups_failed"] == len(groups)
+
+
+class _Slow:
+    """A backend whose solves report ``wall`` more seconds than they took (as on a loaded
+    machine), or (``burn``) first spend that much CPU time."""
+
+    def __init__(self, inner, wall: float, burn: bool = False):
+        self.inner, self.wall, self.burn = inner, wall, burn
+        self.name, self.problem_classes = inner.name, inner.problem_classes
+
+    def solve(self, nlp, **kw):
+        import time
+
+        if self.burn:
+            end = time.process_time() + self.wall
+            while time.process_time() < end:
+                pass
+        res = self.inner.solve(nlp, **kw)
+        return res.replace(seconds=res.seconds + self.wall)
+
+
+def test_the_shared_time_budget_counts_cpu_seconds_not_wall_seconds(real_candidate):
+    # the groups share max_cpu_time in CPU seconds: slow wall clocks leave every group
+    # its solve; CPU time spent by the first group leaves the others none
+    form, nlp, X0 = real_candidate
+    groups = agent_groups(nlp)
+    slow = build_formulation(NLPConfig(temperature=0.0, max_cpu_time=5.0))
+    slow.backend = _Slow(form.backend, 100.0)
+    _, status, _, usable, info = slow._solve_groups(nlp, X0)
+    assert usable and info["groups_failed"] == 0 and info["groups"] == len(groups)
+    assert info["seconds"] >= 100.0 * len(groups)  # the reported wall seconds stay wall
+    busy = build_formulation(NLPConfig(temperature=0.0, max_cpu_time=0.5))
+    busy.backend = _Slow(form.backend, 0.6, burn=True)
+    _, status, _, usable, info = busy._solve_groups(nlp, X0)
+    assert status == SolveStatus.TIME_LIMIT and info["groups_failed"] == len(groups) - 1
