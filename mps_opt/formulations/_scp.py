@@ -65,7 +65,8 @@ class SCPSettings(_Strict):
     trust_min: float = Field(0.02, gt=0)
     trust_max: float = Field(3.0, gt=0)
     max_iterations: int = Field(15, ge=1)  # QPs per candidate
-    time_limit: float = Field(60.0, gt=0)  # CPU s per candidate (limit_clock): a guard, max_iterations does the work
+    # CPU s per candidate (limit_clock): a guard; max_iterations ends the candidates
+    time_limit: float = Field(60.0, gt=0)
     accept_ratio: float = Field(0.1, gt=0, lt=1)
     tolerance: float = Field(1e-2, gt=0)  # stop: predicted decrease < tol * (1 + merit)
     slack_quadratic: float = Field(1e-2, ge=0)  # slack cost's quadratic part (keeps the QP strictly convex)

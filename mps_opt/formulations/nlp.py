@@ -48,7 +48,8 @@ class NLPConfig(FormulationConfig):
     refine_top: int = Field(1, ge=1)
     smooth_max_temperature: float = Field(0.05, gt=0)
     pair_buffer: float = Field(2.0, ge=0)  # m added to the pair / edge-point reach
-    max_cpu_time: float = Field(60.0, gt=0)  # CPU s per candidate (IPOPT max_cpu_time): a guard, max_iter does the work
+    # CPU s per candidate (IPOPT max_cpu_time): a guard; the solver's max_iter ends the solves
+    max_cpu_time: float = Field(60.0, gt=0)
     # an NLP stopped by max_iter / max_cpu_time: its iterate is used (when it does not
     # raise the exact energy), or the candidate falls back to its smoothed warm start
     on_max_iterations: Literal["use", "fallback"] = "use"

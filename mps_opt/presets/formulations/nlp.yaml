@@ -13,6 +13,6 @@ smooth_max_temperature: 0.05
 pair_buffer: 2.0       # m added to the reach of pairs / edge points chosen at the warm start
 max_cpu_time: 60.0     # CPU s per candidate, shared by its groups (IPOPT counts CPU time too):
                        # a guard only, so that the solver's max_iter (deterministic) ends the
-                       # solves; at 10 s a loaded 2-core VM cut 21 of 256 candidates on an 84-agent scene
+                       # solves; at 10 wall-clock s a loaded 2-core VM cut 21 of 256 candidates on an 84-agent scene
 on_max_iterations: use  # a solve stopped by max_iter / max_cpu_time: its iterate is used, or "fallback"
 split_components: true  # one NLP per group of agents linked by pairs (separable objective); false: one NLP

@@ -21,8 +21,9 @@ trust_max: 3.0
 max_iterations: 15     # QPs per candidate
 heading_rounds: 3      # SCP rounds with box headings refreshed from the velocities
 time_limit: 60.0       # CPU s per candidate: a guard only, so that max_iterations (deterministic)
-                       # ends the candidates. CPU seconds still vary by machine: at 10 s a
-                       # 2-core VM cut 88 of 256 candidates on an 84-agent scene, another 7
+                       # ends the candidates. CPU seconds still vary by machine: at 10 CPU s
+                       # a 2-core AMD VM cut 88 of 256 candidates on an 84-agent scene (an
+                       # Intel VM, counting 10 wall-clock s, cut 7)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 accept_ratio: 0.1
