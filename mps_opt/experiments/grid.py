@@ -195,6 +195,9 @@ def parse_grid(data: Any, source: str | os.PathLike | None = None,
         raise ConfigError(f"{where}: key 'metrics_config': unknown {spec.metrics_config!r}; "
                           f"known: {', '.join(CONFIGS)}")
     shared_dir = Path(shared) if shared is not None else default_shared()
+    # a relative --shared or $MPS_OPT_SHARED is where the user typed it (the working
+    # directory), not beside the grid file as the grid's own relative paths are
+    shared_dir = shared_dir.absolute() if shared_dir is not None else None
     folder = src.parent if src else Path.cwd()
     scenarios = []
     for i, s in enumerate(spec.scenarios):

@@ -91,6 +91,23 @@ def test_shared_variable_must_be_set(monkeypatch):
     assert str(g.scenarios[0]).startswith("/elsewhere/")
 
 
+def test_a_relative_shared_dir_is_relative_to_the_working_directory(tmp_path, monkeypatch):
+    # `MPS_OPT_SHARED=../shared mps-opt sweep experiments/ablation.yaml` (the README's
+    # command) means ../shared from where it is typed, not from the grid's folder
+    (tmp_path / "experiments").mkdir()
+    grid = _write(tmp_path / "experiments", {"scenarios": ["${shared}/data", "scenes"],
+                                             "cells": [{"formulation": "two_step"}]})
+    work = tmp_path / "users" / "checkout"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("MPS_OPT_SHARED", "../shared")
+    g = load_grid(grid)
+    assert g.scenarios[0].resolve() == (tmp_path / "users" / "shared" / "data").resolve()
+    assert g.scenarios[1] == tmp_path / "experiments" / "scenes"  # the grid's own: beside it
+    g = load_grid(grid, shared="../other")
+    assert g.scenarios[0].resolve() == (tmp_path / "users" / "other" / "data").resolve()
+
+
 def test_bundled_grids_parse():
     smoke = load_grid(REPO / "experiments" / "smoke.yaml")
     assert len(smoke.cells) == 2 and all(p.exists() for p in smoke.scenarios)
