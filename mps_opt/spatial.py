@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 STRIDE = np.int64(1) << np.int64(31)  # > any cell coordinate of a map within +-1e7 m
@@ -26,6 +27,19 @@ _DILATE_MAX = 1 << 26  # cells of the largest box searched as a boolean grid (64
 # of the bundled data is 53 m) is not resampled, only its end vertices index it, so that
 # one corrupt vertex thousands of km away costs two points, not millions
 MAX_RESAMPLED_SEGMENT = 1000.0
+
+
+@numba.njit(cache=True, inline="always")
+def dense_row(dense, ox, oy, inv_cell, Gx, Gy, x, y):
+    """Inside compiled kernels, what :meth:`OccupiedCells.rows` does with its dense row
+    map ``dense`` [Gx * Gy + 1]: the row of the cell of (x, y) (grid origin (ox, oy),
+    inv_cell = 1 / cell, arithmetic in the dtype of the arguments), -1 where the cell is
+    not occupied or outside the box (NaN coordinates are outside)."""
+    gx = np.floor((x - ox) * inv_cell)
+    gy = np.floor((y - oy) * inv_cell)
+    if gx >= 0 and gx < Gx and gy >= 0 and gy < Gy:  # NaN fails every test
+        return dense[int(gx) * int(Gy) + int(gy)]
+    return -1
 
 
 def segment_steps(length: np.ndarray, step: float) -> np.ndarray:

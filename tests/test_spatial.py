@@ -23,6 +23,27 @@ from corrupt_scenes import FAR, real, with_far_road_edge
 REPO = Path(__file__).resolve().parents[2]
 
 
+def test_compiled_half_planes_equal_the_array_code_on_a_real_map():
+    # the keep-on-road half-planes of constrained_qp: the compiled pass (a grid with a
+    # dense cell table) gives bit for bit what the array code (the sparse-table path) does,
+    # at points around the real map's road edges, outside its box and NaN
+    sc = real()
+    grid = road_edge_grid(sc.road_map, 1.0, 5.0)
+    assert grid.occupied.dense is not None
+    sparse = dataclasses.replace(grid, occupied=dataclasses.replace(grid.occupied, dense=None),
+                                 _derived={})
+    rng = np.random.default_rng(3)
+    mid = 0.5 * (grid.start + grid.end)
+    pts = mid[rng.integers(0, len(mid), 20000)] + rng.normal(0, 4.0, (20000, 2))
+    pts[:3] = [[np.nan, 0.0], [1e9, 1e9], [-1e9, 5.0]]
+    pts = pts.reshape(100, 200, 2)
+    fast, slow = grid.half_planes(pts), sparse.half_planes(pts)
+    assert fast[3].sum() > 5000 and not fast[3].all()  # near and far points both
+    for a, b in zip(fast, slow):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+
+
 def test_sparse_and_dense_row_maps_agree():
     rng = np.random.default_rng(0)
     pts = rng.uniform(0, 60, (300, 2))

@@ -16,6 +16,7 @@ import numba
 import numpy as np
 
 from mps_opt.compiled import launch as _launch
+from mps_opt.spatial import dense_row
 
 
 @numba.njit(cache=True, inline="always")
@@ -211,12 +212,7 @@ def _state_pass(st, h0, ms2, cells, dense, grid, table_xy, lower, agent, c2, ob,
             if not use_ob:
                 continue
             if lookup:
-                gx = np.floor((x - ox) * inv_cell)
-                gy = np.floor((y - oy) * inv_cell)
-                if gx >= 0 and gx < Gx and gy >= 0 and gy < Gy:  # NaN fails every test
-                    u = dense[int(gx) * int(Gy) + int(gy)]
-                else:
-                    u = -1
+                u = dense_row(dense, ox, oy, inv_cell, Gx, Gy, x, y)
             else:
                 u = cells[((k * J + j) * N + n) * F + t]
             if u < 0 or lower[u] >= agent[n, 2]:  # no point within the field's reach

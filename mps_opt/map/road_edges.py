@@ -29,10 +29,11 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mps_opt.spatial import MAX_RESAMPLED_SEGMENT, OccupiedCells, segment_steps
+from mps_opt.spatial import MAX_RESAMPLED_SEGMENT, OccupiedCells, dense_row, segment_steps
 
 FAR = 1.0e7  # sentinel coordinate: every field is 0 there
 OFFROAD_SEARCH = 50.0  # m; no road edge this near: on-road (the proposals' test)
@@ -396,27 +397,76 @@ class RoadEdgeGrid:
         """Half-planes at points [..., 2]: (normal [..., 2], closest point [..., 2],
         clearance [...] = n . (p - c), found [...]); found is False where no segment is
         within ``radius`` (normal and point are then zeros, clearance inf). Only points
-        with a segment in their cell are evaluated."""
+        with a segment in their cell are evaluated; where the grid has a dense cell table
+        (a box of moderate size), lookup and projection are one compiled pass (the same
+        float64 operations in the same order as the array code)."""
         shape = points.shape[:-1]
-        flat = points.reshape(-1, 2)
-        seg = self.segment_of(flat)
-        idx = np.flatnonzero(seg >= 0)
-        p, s = flat[idx], seg[idx]
-        a, d, n = self.start[s], self.end[s] - self.start[s], self.normal[s]
-        t = np.clip(np.einsum("ij,ij->i", p - a, d) / np.maximum(np.einsum("ij,ij->i", d, d),
-                                                                  1e-12), 0.0, 1.0)
-        c = a + t[:, None] * d
-        off = p - c
-        near = np.einsum("ij,ij->i", off, off) <= self.radius ** 2
-        idx, n, c, off = idx[near], n[near], c[near], off[near]
+        flat = np.ascontiguousarray(points.reshape(-1, 2), dtype=np.float64)
         normal = np.zeros_like(flat)
         closest = np.zeros_like(flat)
-        clearance = np.full(flat.shape[0], np.inf, dtype=flat.dtype)
+        clearance = np.full(flat.shape[0], np.inf)
         found = np.zeros(flat.shape[0], bool)
-        normal[idx], closest[idx], found[idx] = n, c, True
-        clearance[idx] = np.einsum("ij,ij->i", off, n)
+        if self.occupied.dense is not None and self.num_segments and len(flat):
+            from mps_opt.compiled import launch
+
+            f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+            segments = _on(self, ("kernel_segments",), lambda: (
+                np.ascontiguousarray(self.nearest, np.int64), f64(self.start),
+                f64(self.end - self.start), f64(self.normal)))
+            Gx, Gy = self.occupied.shape
+            launch(_half_plane_pass, (flat, self.occupied.dense, f64(self.origin),
+                                      1.0 / self.cell, int(Gx), int(Gy), *segments,
+                                      float(self.radius) ** 2, normal, closest, clearance,
+                                      found))
+        else:
+            seg = self.segment_of(flat)
+            idx = np.flatnonzero(seg >= 0)
+            p, s = flat[idx], seg[idx]
+            a, d, n = self.start[s], self.end[s] - self.start[s], self.normal[s]
+            t = np.clip(np.einsum("ij,ij->i", p - a, d) /
+                        np.maximum(np.einsum("ij,ij->i", d, d), 1e-12), 0.0, 1.0)
+            c = a + t[:, None] * d
+            off = p - c
+            near = np.einsum("ij,ij->i", off, off) <= self.radius ** 2
+            idx, n, c, off = idx[near], n[near], c[near], off[near]
+            normal[idx], closest[idx], found[idx] = n, c, True
+            clearance[idx] = np.einsum("ij,ij->i", off, n)
         return (normal.reshape(shape + (2,)), closest.reshape(shape + (2,)),
                 clearance.reshape(shape), found.reshape(shape))
+
+
+@numba.njit(cache=True, parallel=True)
+def _half_plane_pass(pts, dense, origin, inv_cell, Gx, Gy, nearest, start, d, nrm, r2,
+                     normal, closest, clearance, found):
+    """:meth:`RoadEdgeGrid.half_planes` for points pts [M, 2] with the dense cell table
+    dense [Gx * Gy + 1] (the row of each cell, -1: none; cell = floor((p - origin) *
+    inv_cell) as :meth:`OccupiedCells.rows`), in place in normal, closest [M, 2],
+    clearance, found [M] (left as they are where no segment is within r2 = radius^2)."""
+    for i in numba.prange(pts.shape[0]):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        row = dense_row(dense, origin[0], origin[1], inv_cell, Gx, Gy, x, y)
+        if row < 0:
+            continue
+        s = nearest[row]
+        if s < 0:
+            continue
+        ax, ay = start[s, 0], start[s, 1]
+        dx, dy = d[s, 0], d[s, 1]
+        t = ((x - ax) * dx + (y - ay) * dy) / max(dx * dx + dy * dy, 1e-12)
+        t = min(max(t, 0.0), 1.0)
+        cx = ax + t * dx
+        cy = ay + t * dy
+        ox = x - cx
+        oy = y - cy
+        if not (ox * ox + oy * oy <= r2):
+            continue
+        normal[i, 0] = nrm[s, 0]
+        normal[i, 1] = nrm[s, 1]
+        closest[i, 0] = cx
+        closest[i, 1] = cy
+        clearance[i] = ox * nrm[s, 0] + oy * nrm[s, 1]
+        found[i] = True
 
 
 def _dense_tree(grid: RoadEdgeGrid):
