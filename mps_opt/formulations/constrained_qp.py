@@ -11,9 +11,10 @@ The QP of a trajectory whose unconstrained optimum (the closed form) already sat
 every row *is* solved by that optimum (convex problem, no active constraint), so only the
 trajectories that violate a row go to the QP backend (``screen: false`` sends every one,
 for agreement tests). With ``screen_families`` (default) a trajectory's QP first gets only
-the row families (speed / acceleration / road edge) of the most common violated set
-(mostly acceleration only: 640 of 1360 rows); where a dropped family binds at that
-optimum the QP is solved again with every row (exact, see ``_solve_screened``). A failed
+the row families (speed / acceleration / road edge) that its unconstrained optimum
+violates (mostly acceleration only: 640 of 1360 rows); where a dropped family binds at
+that optimum the QP is solved again with that family added (exact, see
+``_solve_screened``). A failed
 QP keeps the unconstrained optimum (the two_step answer for that trajectory) and counts as
 a fallback; its status is reported.
 
@@ -96,8 +97,8 @@ class ConstrainedQPConfig(FormulationConfig):
     limits: LimitsConfig = LimitsConfig()
     road_edge: RoadEdgeConstraintConfig = RoadEdgeConstraintConfig()
     screen: bool = True  # only trajectories whose unconstrained optimum violates a row
-    # and (with screen) first only the row families it violates, re-solved with every
-    # row where a dropped family binds (exact; see _solve_screened)
+    # and (with screen) first only the row families it violates, re-solved with a dropped
+    # family added where it binds (exact; see _solve_screened)
     screen_families: bool = True
     tolerance: float = Field(1e-6, ge=0)  # violation (m, m/s) counted as a violation
 
@@ -282,12 +283,16 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     ``build(items, families)``: the QP of the items (indices into idx) with the rows of
     those families.
 
-    With ``screen_families`` the trajectories whose unconstrained optimum violates the
-    most common set of row families (speed, acceleration, road edge; on the real scene:
-    acceleration only, 640 of 1360 rows) are first solved with only those families; the
-    others, and every one whose relaxed optimum violates a dropped family (> tolerance),
-    are solved with every row. Exact: a relaxation's optimum that satisfies every row is
-    the optimum (convex QP)."""
+    With ``screen_families`` each trajectory is first solved with only the row families
+    (speed, acceleration, road edge) that its unconstrained optimum violates, one backend
+    call per family set; a trajectory whose optimum then violates a dropped family (>
+    tolerance) is solved again with that family added, and one whose relaxed QP failed
+    (other than proven infeasible, which holds with more rows too) with every row, until
+    none does (at most one round per family: each re-solve adds one). Exact: a
+    relaxation's optimum that satisfies every row is the optimum (convex QP). On the
+    bundled scene no optimum had a speed row (640 of 1360) active once the acceleration
+    rows held, so the trajectories that need the road-edge rows are solved with 720 rows
+    instead of 1360."""
     S = cfg.limits.polygon_sides
     B = len(idx)
     everything = np.arange(B)
@@ -296,34 +301,38 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
         return (np.asarray(res.solution), np.asarray(res.statuses).reshape(-1), res.iterations,
                 Counter(res.extras.get("resolved", {})))
     resolved: Counter = Counter()
-    fam = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
+    bits = 1 << np.arange(len(FAMILIES))
+    full = int(bits.sum())
+    need = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
+    need[~need.any(1)] = True  # (never: idx holds the violating trajectories only)
     sol = np.zeros((B, F, 4))
     st = np.empty(B, dtype=object)
     iterations = 0
-    # one relaxed pass for the most common family set (each backend call has a fixed
-    # cost per iteration, so few calls), then one pass with every row for the rest
-    codes = fam @ (1 << np.arange(len(FAMILIES)))
-    values, counts = np.unique(codes, return_counts=True)
-    common = int(values[np.argmax(counts)])
-    first = np.flatnonzero(codes == common) if not fam[codes == common].all() else \
-        np.zeros(0, np.int64)
-    rest = np.setdiff1d(everything, first)
-    if len(first):
-        res = backend.solve(build(first, [f for i, f in enumerate(FAMILIES) if common >> i & 1]))
-        resolved.update(res.extras.get("resolved", {}))
-        sol[first] = np.asarray(res.solution)
-        st[first] = list(np.asarray(res.statuses).reshape(-1))
-        iterations = res.iterations
-        vv = violations(sol[first], current[first], dt=dt, sides=S,
-                        **{k: a[first] for k, a in sub.items()})
-        bind = np.stack([vv[f] > cfg.tolerance for f in FAMILIES], 1).any(1)
-        rest = np.concatenate([rest, first[bind]])  # a dropped family binds
-    if len(rest):
-        res = backend.solve(build(rest))
-        resolved.update(res.extras.get("resolved", {}))
-        sol[rest] = np.asarray(res.solution)
-        st[rest] = list(np.asarray(res.statuses).reshape(-1))
-        iterations = max(iterations, res.iterations)
+    todo = everything
+    for _ in range(len(FAMILIES)):
+        codes = need[todo] @ bits
+        for code in np.unique(codes):  # one backend call per family set
+            items = todo[codes == code]
+            res = backend.solve(build(items, [f for i, f in enumerate(FAMILIES)
+                                              if code >> i & 1]))
+            resolved.update(res.extras.get("resolved", {}))
+            sol[items] = np.asarray(res.solution)
+            st[items] = list(np.asarray(res.statuses).reshape(-1))
+            iterations = max(iterations, res.iterations)
+        todo = todo[codes != full]  # solved with every row: done
+        if not len(todo):
+            break
+        vv = violations(sol[todo], current[todo], dt=dt, sides=S,
+                        **{k: a[todo] for k, a in sub.items()})
+        add = np.stack([vv[f] > cfg.tolerance for f in FAMILIES], 1) & ~need[todo]
+        # a relaxation that failed: every row; one proven infeasible needs no more (with
+        # more rows the QP stays infeasible)
+        failed = np.array([not SolveStatus(s).ok and SolveStatus(s) != SolveStatus.INFEASIBLE
+                           for s in st[todo]], bool)
+        add[failed] = True
+        redo = add.any(1)
+        need[todo[redo]] |= add[redo]
+        todo = todo[redo]
     return sol, st, iterations, resolved
 
 

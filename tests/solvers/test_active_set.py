@@ -144,6 +144,64 @@ def test_real_scene_constrained_qps_agree_with_clarabel(real_case, families):
     assert relative_deviation(b, a, cur) < TOL
 
 
+def test_family_rounds_add_only_the_families_that_bind(real_case):
+    # each trajectory's QP first gets the row families its unconstrained optimum violates
+    # (one backend call per family set); one whose relaxed optimum then violates a dropped
+    # family is solved again with it added. On the real scene some need a second round
+    # (acceleration + road edge), and the answers are those of every row at once.
+    hist, batch, smooth = real_case
+    K, J, N, F = batch.shape
+    backend = _as(retry_failed=False)
+    rows = []
+
+    class Recording:
+        def solve(self, qp):
+            rows.append(qp.num_constraints)
+            return backend.solve(qp)
+
+    a, ca, fa, _, na = solve_constrained(ConstrainedQPConfig(), Recording(), batch, hist,
+                                         smooth)
+    b, cb, fb, _, nb = solve_constrained(ConstrainedQPConfig(screen_families=False), backend,
+                                         batch, hist, smooth)
+    S = 8
+    acceleration, road = F * S, F
+    assert acceleration in rows and acceleration + road in rows  # a second round
+    assert na == nb and fa == fb == 0 and ca == cb
+    cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4))
+    assert relative_deviation(a, b, cur) < TOL
+
+
+def test_a_relaxation_proven_infeasible_is_not_solved_again(real_case):
+    # more rows keep an infeasible QP infeasible, so a trajectory whose relaxed QP is
+    # proven infeasible keeps that status; one whose relaxed QP failed otherwise is solved
+    # again with every row
+    from mps_opt.problems import SolveResult
+
+    hist, batch, smooth = real_case
+    F = batch.shape[3]
+    everything = 2 * F * 8 + F
+
+    def run(status):
+        rows = []
+
+        class Failing:
+            def solve(self, qp):
+                rows.append(qp.num_constraints)
+                B = qp.batch_shape[0]
+                st = status if qp.num_constraints < everything else SolveStatus.INFEASIBLE
+                return SolveResult(np.full((B, F, 4), np.nan), st, 0, 0.0, "failing",
+                                   statuses=np.array([st] * B, dtype=object))
+
+        _, counts, fallbacks, _, n = solve_constrained(ConstrainedQPConfig(), Failing(), batch,
+                                                       hist, smooth)
+        return rows, counts, fallbacks, n
+
+    rows, counts, fallbacks, n = run(SolveStatus.INFEASIBLE)
+    assert everything not in rows and counts["infeasible"] == fallbacks == n > 5
+    rows, counts, fallbacks, n = run(SolveStatus.NUMERICAL_ERROR)
+    assert rows.count(everything) == 1 and counts["infeasible"] == fallbacks == n
+
+
 def test_shared_a_batches_use_h_and_agree_with_the_sparse_steps(real_case):
     # the relaxed pass's QPs (acceleration rows only: one A for every item) go through
     # H = A C A'; the same QPs with H switched off (shared_rows=0) and by clarabel give

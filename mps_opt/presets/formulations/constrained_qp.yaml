@@ -31,6 +31,6 @@ road_edge:
   agent_types: [vehicle]
   grid_cell: 1.0
 screen: true         # QP only where the unconstrained optimum violates a limit
-screen_families: true  # first only the violated row families (exact: re-solved with every row
-                       # where a dropped family binds)
+screen_families: true  # first only the violated row families (exact: re-solved with a dropped
+                       # family added where it binds)
 tolerance: 1.0e-6
