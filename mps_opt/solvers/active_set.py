@@ -160,9 +160,13 @@ class ActiveSetBackend(FallbackQPBackend):
             code = np.zeros(B, np.int64)
             its = np.zeros(B, np.int64)
             av = Av if Av is not None else np.zeros((B, 0))
+            # A's row pointers and column indices unsigned: numba then indexes with them
+            # without the negative-index wraparound, which costs a shift, a mask and an add
+            # per sparse read (the same answers, bit for bit)
+            indptr, cols = pat.indptr.astype(np.uint64), pat.cols.astype(np.uint64)
             with kernel_threads(cfg.threads), np.errstate(all="ignore"):
                 solve_batch(todo.astype(np.int64), q, l, u, av, x, C, H, Pb, Lb, pat.p_bandwidth,
-                            pat.indptr, pat.cols, pat.const, pat.slot, cfg.tol_feas,
+                            indptr, cols, pat.const, pat.slot, cfg.tol_feas,
                             cfg.tol_dual, cfg.dependence, cfg.max_iter, cfg.max_active, code,
                             its)
             iters[todo] = its[todo]

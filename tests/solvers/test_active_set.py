@@ -202,6 +202,30 @@ def test_a_relaxation_proven_infeasible_is_not_solved_again(real_case):
     assert rows.count(everything) == 1 and counts["infeasible"] == fallbacks == n
 
 
+def test_unsigned_sparse_indices_change_no_bit(real_case, monkeypatch):
+    # the kernel gets A's row pointers and column indices as uint64 (numba then indexes
+    # without the negative-index wraparound); with int64 ones it gives the same bits
+    import mps_opt.solvers._active_set_kernel as kernel
+
+    hist, batch, smooth = real_case
+    cfg = ConstrainedQPConfig(screen_families=False)  # every row: per-item A values
+    fast = solve_constrained(cfg, _as(retry_failed=False), batch, hist, smooth)
+    launched = kernel.solve_batch
+    dtypes = []
+
+    def signed(*args):
+        args = list(args)
+        dtypes.append((args[11].dtype, args[12].dtype))
+        args[11], args[12] = args[11].astype(np.int64), args[12].astype(np.int64)
+        launched(*args)
+
+    monkeypatch.setattr(kernel, "solve_batch", signed)
+    slow = solve_constrained(cfg, _as(retry_failed=False), batch, hist, smooth)
+    assert dtypes and set(dtypes) == {(np.dtype(np.uint64), np.dtype(np.uint64))}
+    np.testing.assert_array_equal(fast[0], slow[0])
+    assert fast[1] == slow[1] and fast[4] == slow[4] > 5
+
+
 def test_shared_a_batches_use_h_and_agree_with_the_sparse_steps(real_case):
     # the relaxed pass's QPs (acceleration rows only: one A for every item) go through
     # H = A C A'; the same QPs with H switched off (shared_rows=0) and by clarabel give
