@@ -152,7 +152,9 @@ def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: 
         ok = (on_road_now & batch.present[ks[first], ns[first]])[back][:, None]
         # a half-plane that excludes the agent's current position (the anchor's nearest
         # edge is another one than the agent's) would force a jump: left out
-        start_ok = ((p0[back][:, None, :] - cp) * nrm).sum(-1) >= want[:, None]
+        pb = p0[back]  # (n . (p0 - c) per component: the same sum as over the last axis)
+        start_ok = ((pb[:, None, 0] - cp[..., 0]) * nrm[..., 0]
+                    + (pb[:, None, 1] - cp[..., 1]) * nrm[..., 1]) >= want[:, None]
         normal[sel] = nrm
         point[sel] = cp - batch.origin
         on[sel] = found & ok & start_ok
@@ -211,15 +213,17 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
 
         sol, st, iterations, resolved = _solve_screened(cfg, backend, build, v, idx, c[idx],
                                                         sub, batch.dt, F)
-        good = np.array([SolveStatus(s).ok for s in st], bool)
+        codes, kinds = _status_codes(st)
+        good = np.array([k.ok for k in kinds], bool)[codes]
         good &= np.isfinite(sol).all((-1, -2))
         states[idx[good]] = sol[good]
         w = mult[idx]
         # a fallback is a trajectory left without its QP's answer; the solves a backend
         # handed to its own fallback (and that one finished) are statuses, not fallbacks
         fallbacks = int(w[~good].sum())
-        for s_, k_ in zip(st, w):
-            counts[SolveStatus(s_).value] += int(k_)
+        per_kind = np.bincount(codes, weights=w, minlength=len(kinds))
+        for kind, count in zip(kinds, per_kind):
+            counts[kind.value] += int(count)
         counts.update(resolved)  # solves the backend handed to its own fallback
     return (states[inverse].reshape(K, J, N, F, 4), counts, fallbacks, iterations,
             int(mult[idx].sum()))
@@ -327,8 +331,8 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
         add = np.stack([vv[f] > cfg.tolerance for f in FAMILIES], 1) & ~need[todo]
         # a relaxation that failed: every row; one proven infeasible needs no more (with
         # more rows the QP stays infeasible)
-        failed = np.array([not SolveStatus(s).ok and SolveStatus(s) != SolveStatus.INFEASIBLE
-                           for s in st[todo]], bool)
+        codes, kinds = _status_codes(st[todo])
+        failed = np.array([not k.ok and k != SolveStatus.INFEASIBLE for k in kinds], bool)[codes]
         add[failed] = True
         redo = add.any(1)
         need[todo[redo]] |= add[redo]
@@ -387,3 +391,13 @@ class ConstrainedQP:
                           {"prepare": t1 - t0, "smooth": t2 - t1, "qp": t3 - t2,
                            "score": t4 - t3, "select": t5 - t4},
                           iters, {"qp_trajectories": int(nqp)})
+
+
+def _status_codes(statuses) -> tuple[np.ndarray, list[SolveStatus]]:
+    """(codes [B] int64, kinds): statuses [B] (SolveStatus or their values) as indices
+    into the distinct kinds, in order of first appearance (one enum lookup per kind,
+    not per trajectory)."""
+    index = {s: i for i, s in enumerate(dict.fromkeys(statuses))}
+    codes = np.fromiter(map(index.__getitem__, statuses), np.int64, len(statuses))
+    return codes, [SolveStatus(s) for s in index]
+
