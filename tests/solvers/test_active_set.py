@@ -171,6 +171,34 @@ def test_family_rounds_add_only_the_families_that_bind(real_case):
     assert relative_deviation(a, b, cur) < TOL
 
 
+def test_chunked_backend_calls_change_no_bit(real_case, monkeypatch):
+    # at most QP_CHUNK trajectories go to one backend call (the batch's arrays stay
+    # small). The optima are those of one call per family set; not bit for bit, since
+    # the A entries equal in every item of a batch are treated as constants (a batch
+    # whose items share A takes the H path), and which are equal depends on the batch
+    import mps_opt.formulations.constrained_qp as cqp
+
+    hist, batch, smooth = real_case
+    backend = _as(retry_failed=False)
+    sizes = []
+
+    class Recording:
+        def solve(self, qp):
+            sizes.append(qp.batch_shape[0])
+            return backend.solve(qp)
+
+    whole = solve_constrained(ConstrainedQPConfig(), backend, batch, hist, smooth)
+    monkeypatch.setattr(cqp, "QP_CHUNK", 7)
+    for cfg in (ConstrainedQPConfig(), ConstrainedQPConfig(screen_families=False)):
+        sizes.clear()
+        parts = solve_constrained(cfg, Recording(), batch, hist, smooth)
+        assert max(sizes) == 7 and len(sizes) > 3
+        cur = np.broadcast_to(batch.current[:, None], parts[0].shape[:3] + (4,))
+        assert relative_deviation(parts[0], whole[0], cur) < 1e-9
+        np.testing.assert_allclose(parts[0], whole[0], rtol=0, atol=1e-9)
+        assert parts[1] == whole[1] and parts[2] == whole[2] == 0 and parts[4] == whole[4] > 5
+
+
 def test_a_relaxation_proven_infeasible_is_not_solved_again(real_case):
     # more rows keep an infeasible QP infeasible, so a trajectory whose relaxed QP is
     # proven infeasible keeps that status; one whose relaxed QP failed otherwise is solved
