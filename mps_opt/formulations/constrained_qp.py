@@ -302,19 +302,16 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     S = cfg.limits.polygon_sides
     B = len(idx)
     everything = np.arange(B)
+    sol = np.zeros((B, F, 4))
+    st = np.empty(B, dtype=object)
+    resolved: Counter = Counter()
     if not (cfg.screen and cfg.screen_families) or v is None:
-        sol = np.zeros((B, F, 4))
-        st = np.empty(B, dtype=object)
-        resolved = Counter()
         iterations = _solve_chunks(backend, build, everything, FAMILIES, sol, st, resolved)
         return sol, st, iterations, resolved
-    resolved: Counter = Counter()
     bits = 1 << np.arange(len(FAMILIES))
     full = int(bits.sum())
     need = np.stack([v[f][idx] > cfg.tolerance for f in FAMILIES], 1)  # [B, 3]
     need[~need.any(1)] = True  # (never: idx holds the violating trajectories only)
-    sol = np.zeros((B, F, 4))
-    st = np.empty(B, dtype=object)
     iterations = 0
     todo = everything
     for _ in range(len(FAMILIES)):
