@@ -79,10 +79,31 @@ def overlapping_now(batch: CandidateBatch, k: int) -> dict:
     return dict(zip(zip(iu[hit].tolist(), ju[hit].tolist()), sep[hit].tolist()))
 
 
+_POOLS: dict = {}
+
+
+def _map_candidates(fn, work: list, threads: int) -> list:
+    """[fn(w) for w in work], by a pool of ``threads`` threads when > 1 (the results in
+    the order of ``work``). The candidates are independent problems and each is refined
+    whole in one thread, so the answers do not depend on the thread count; a backend
+    that releases the GIL (OSQP) then runs on both cores of a 2-core machine while the
+    other thread builds its next QP."""
+    if threads <= 1 or len(work) <= 1:
+        return [fn(w) for w in work]
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = _POOLS.get(threads)
+    if pool is None:
+        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="candidate")
+    return list(pool.map(fn, work))
+
+
 def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refinement:
     """two_step, then ``refine_one(batch, states [N, F, 4], k, j) -> (states, status,
     iterations, info)`` on the best ``formulation.config.refine_top`` candidates of each
-    rollout, re-score, softmin among the refined."""
+    rollout, re-score, softmin among the refined. With ``config.candidate_threads`` > 1
+    the candidates are refined by that many threads (``refine_one`` must then be safe to
+    call concurrently); the results are folded in the same order either way."""
     t0 = time.perf_counter()
     cfg = formulation.config
     K, J, N, F = proposals.anchors.shape[:4]
@@ -106,18 +127,20 @@ def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refineme
     iterations = []
     infos = []
     refined = states.copy()
-    for k in range(K):
-        for j in top[k]:
-            if not np.isfinite(E0[k, j]):
-                counts[SolveStatus.SKIPPED.value] += 1
-                continue
-            X, status, its, info = refine_one(batch, states[k, j], k, int(j))
-            counts[SolveStatus(status).value] += 1
-            iterations.append(its)
-            infos.append(info)
-            if info.get("fallback", False):
-                fallbacks += 1
-            refined[k, j] = X
+    work = [(k, int(j)) for k in range(K) for j in top[k]]
+    skipped = [(k, j) for k, j in work if not np.isfinite(E0[k, j])]
+    if skipped:
+        counts[SolveStatus.SKIPPED.value] += len(skipped)
+    work = [(k, j) for k, j in work if np.isfinite(E0[k, j])]
+    threads = int(getattr(cfg, "candidate_threads", 1))
+    outs = _map_candidates(lambda kj: refine_one(batch, states[kj], *kj), work, threads)
+    for (k, j), (X, status, its, info) in zip(work, outs):  # in the order of the work
+        counts[SolveStatus(status).value] += 1
+        iterations.append(its)
+        infos.append(info)
+        if info.get("fallback", False):
+            fallbacks += 1
+        refined[k, j] = X
     t2 = time.perf_counter()
     kk = np.repeat(np.arange(K), M)
     jj = top.reshape(-1)

@@ -306,6 +306,33 @@ def test_scp_sessions_give_the_same_answers_on_threads():
 
 
 
+def test_scp_candidates_on_threads_give_the_same_answers_in_the_same_order():
+    # each candidate is refined whole in one thread and the results are folded in the
+    # order of the candidates: the thread count changes no answer, statistic or order
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+    from mps_opt.scene import initial_history
+
+    from solvers.common import REAL
+
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 2)
+    props = LaneGraphProposal().propose(hist, 30, 4, np.random.default_rng(2))
+    out = {}
+    for threads in (1, 3):
+        cfg = SCPConfig(temperature=1.0, refine_top=2, candidate_threads=threads)
+        out[threads] = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
+    a, b = out[1], out[3]
+    assert len(a.info["candidates"]) == 4
+    np.testing.assert_array_equal(a.trajectory, b.trajectory)
+    np.testing.assert_array_equal(a.chosen, b.chosen)
+    np.testing.assert_array_equal(a.energies, b.energies)
+    assert a.status_counts == b.status_counts and a.fallbacks == b.fallbacks
+    drop = lambda c: {k: v for k, v in c.items() if k != "seconds"}  # noqa: E731
+    assert [drop(c) for c in a.info["candidates"]] == [drop(c) for c in b.info["candidates"]]
+
+
 def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
     # another heading round runs after a converged one only when the refreshed headings
     # raise the merit by more than the stopping tolerance; otherwise the refinement ends
@@ -338,7 +365,8 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
     sc = load_scenario(REAL)
     hist = initial_history(sc, sim_agent_indices(sc), 1)
     props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
-    cfg = SCPConfig(temperature=0.0, refine_top=3)
+    # one candidate at a time: the spies append to per_candidate in call order
+    cfg = SCPConfig(temperature=0.0, refine_top=3, candidate_threads=1)
     build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
     tol = lambda f: cfg.tolerance * (1.0 + abs(f))  # noqa: E731
     ended_early = 0

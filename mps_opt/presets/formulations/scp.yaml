@@ -26,6 +26,8 @@ time_limit: 60.0       # CPU s per candidate: a guard only, so that max_iteratio
                        # Intel VM, counting 10 wall-clock s, cut 7)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
+candidate_threads: 2   # candidates refined at once, one thread each (same answers for any
+                       # count; OSQP releases the GIL, so both cores of a 2-core machine work)
 accept_ratio: 0.1
 tolerance: 0.01        # stop when the predicted decrease < tolerance * (1 + merit)
 qp_options:            # passed to the QP backend for the subproblems
