@@ -72,6 +72,21 @@ def _algebra() -> str:
     return _ALGEBRA[0]
 
 
+_DEFAULT_RHO: list = []
+
+
+def _default_rho() -> float:
+    """OSQP's default rho (what a set-up without one uses), looked up once."""
+    if not _DEFAULT_RHO:
+        import osqp
+
+        ext = osqp.OSQP(algebra=_algebra()).ext
+        settings = ext.OSQPSettings()
+        ext.osqp_set_default_settings(settings)
+        _DEFAULT_RHO.append(float(settings.rho))
+    return _DEFAULT_RHO[0]
+
+
 class _OsqpItemSolver:
     def __init__(self, qp: QuadraticProgram, cfg: OsqpConfig):
         import osqp
@@ -86,6 +101,10 @@ class _OsqpItemSolver:
             scaling=cfg.scaling)
         if cfg.time_limit > 0:
             self._settings["time_limit"] = cfg.time_limit
+        if cfg.rho == _default_rho():
+            # the interface refactorizes the KKT matrix after every set-up that is given a
+            # rho (update_rho), to the same factor where rho is OSQP's default anyway
+            del self._settings["rho"]
         self._osqp = osqp
         self._solver = None
         self._m = qp.num_constraints
