@@ -40,6 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from mps_opt.data.types import ObjectType, SignalState
@@ -429,16 +430,40 @@ def _interp_routes(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarra
     n = np.array([len(g) for g in grids])
     start = np.concatenate([[0], np.cumsum(n)[:-1]])
     G = np.concatenate(grids)
-    L = np.array([idx.routes[r].length for r in used])[inv][:, None]
-    tan = np.stack([idx.routes[r].end_tangent for r in used])[inv]
-    f = np.clip(s, 0.0, L) / GRID_STEP
-    i0 = np.minimum(f.astype(np.int64), (n - 2)[inv][:, None])
-    frac = (f - i0)[..., None]
-    i0 = i0 + start[inv][:, None]
-    out = G[i0] * (1.0 - frac) + G[i0 + 1] * frac
-    extra = np.maximum(s - L, 0.0)
-    out += extra[..., None] * tan[:, None, :]
+    L = np.array([idx.routes[r].length for r in used])[inv]
+    tan = np.ascontiguousarray(np.stack([idx.routes[r].end_tangent for r in used])[inv],
+                               np.float64)
+    s = np.ascontiguousarray(s, np.float64)
+    out = np.empty(s.shape + (2,))
+    if s.size:
+        from mps_opt.compiled import launch
+
+        launch(_interp_pass, (np.ascontiguousarray(G, np.float64), start[inv].astype(np.int64),
+                              (n - 2)[inv].astype(np.int64), np.ascontiguousarray(L, np.float64),
+                              tan, s, float(GRID_STEP), out))
     return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _interp_pass(G, start, last, L, tan, s, step, out):
+    """:func:`_interp_routes` for every point, in place in out [M, F, 2]: route m's grid
+    is G[start[m]:], its last segment starts at index last[m], its length is L[m] and its
+    end tangent tan[m]. The float64 operations of the array form, in its order (clip,
+    divide, truncate, lerp, then the straight extension past the end): the same bits,
+    one pass over memory instead of a dozen [M, F] temporaries."""
+    M, F = s.shape
+    for m in numba.prange(M):
+        Lm = L[m]
+        for k in range(F):
+            v = s[m, k]
+            f = min(max(v, 0.0), Lm) / step
+            i = min(np.int64(f), last[m])
+            fr = f - i
+            w = 1.0 - fr
+            j = i + start[m]
+            e = max(v - Lm, 0.0)
+            out[m, k, 0] = (G[j, 0] * w + G[j + 1, 0] * fr) + e * tan[m, 0]
+            out[m, k, 1] = (G[j, 1] * w + G[j + 1, 1] * fr) + e * tan[m, 1]
 
 
 def _logsumexp(x: np.ndarray, axis: int) -> np.ndarray:

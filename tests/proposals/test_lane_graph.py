@@ -132,3 +132,52 @@ def test_stops_at_stop_sign_and_stays_stopped():
     # The stopped car mostly stays (stay prior 0.8; start 0.2).
     moved = np.linalg.norm(ps.anchors[0, :, 1, -1] - [37.0, 0.0], axis=-1) > 0.5
     assert 0.0 < moved.mean() <= 0.4
+
+
+def _interp_routes_arrays(idx, route, s):
+    """The array form of lane_graph._interp_routes (its code before the compiled pass)."""
+    from mps_opt.proposals.map_index import GRID_STEP
+
+    used, inv = np.unique(route, return_inverse=True)
+    inv = inv.reshape(-1)
+    grids = [idx.routes[r].grid for r in used]
+    n = np.array([len(g) for g in grids])
+    start = np.concatenate([[0], np.cumsum(n)[:-1]])
+    G = np.concatenate(grids)
+    L = np.array([idx.routes[r].length for r in used])[inv][:, None]
+    tan = np.stack([idx.routes[r].end_tangent for r in used])[inv]
+    f = np.clip(s, 0.0, L) / GRID_STEP
+    i0 = np.minimum(f.astype(np.int64), (n - 2)[inv][:, None])
+    frac = (f - i0)[..., None]
+    i0 = i0 + start[inv][:, None]
+    out = G[i0] * (1.0 - frac) + G[i0 + 1] * frac
+    out += np.maximum(s - L, 0.0)[..., None] * tan[:, None, :]
+    return out
+
+
+def test_compiled_route_points_equal_the_array_form_bit_for_bit():
+    # every route the idm proposal built on a real scene, at arc lengths before the
+    # start, on grid points, between them and past the end
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.proposals.lane_graph import _interp_routes
+    from mps_opt.proposals.map_index import GRID_STEP, map_index
+
+    from solvers.common import REAL
+
+    sc = load_scenario(REAL)
+    h = initial_history(sc, sim_agent_indices(sc), 1)
+    build_proposal("idm").propose(h, 40, 8, np.random.default_rng(0))
+    idx = map_index(sc)
+    R = len(idx.routes)
+    assert R > 20
+    rng = np.random.default_rng(3)
+    route = rng.integers(0, R, 4000)
+    length = np.array([r.length for r in idx.routes])[route][:, None]
+    s = rng.uniform(-0.3, 1.3, (4000, 30)) * length
+    s[:, :5] = np.round(s[:, :5] / GRID_STEP) * GRID_STEP  # exactly on grid points
+    s[:, 5] = length[:, 0]  # exactly at the end
+    got = _interp_routes(idx, route, s)
+    want = _interp_routes_arrays(idx, route, s)
+    assert got.shape == want.shape == (4000, 30, 2)
+    np.testing.assert_array_equal(got, want)
