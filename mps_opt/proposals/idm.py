@@ -76,6 +76,7 @@ from __future__ import annotations
 import importlib.resources
 from typing import Annotated, Any
 
+import numba
 import numpy as np
 import yaml
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, ValidationError
@@ -446,7 +447,8 @@ class IDMProposal:
         r_max = float(width.max(initial=0.0)) + max(it.lateral_margin, it.pedestrian_margin)
         ok_len = len(idx.pt_xy)
         kq = min(_LEADER_QUERY_K, ok_len)
-        dist, pt = idx.lane_tree.query(p_xy, k=kq, distance_upper_bound=r_max)
+        # (both cores: the query points are split between threads, the same answers)
+        dist, pt = idx.lane_tree.query(p_xy, k=kq, distance_upper_bound=r_max, workers=2)
         dist, pt = dist.reshape(len(p_xy), kq), pt.reshape(len(p_xy), kq)
         qp, qk = np.nonzero(pt < ok_len)
         pt = pt[qp, qk]
@@ -500,16 +502,13 @@ class IDMProposal:
                 ray_xy = u_end[ray_u] + u_tan[ray_u] * (ray_k * step)[:, None]
                 near = cKDTree(ray_xy).sparse_distance_matrix(
                     cKDTree(p_xy), r_max + 0.5 * step, output_type="ndarray")
-                ri, rp = near["i"], near["j"].astype(np.int64)
+                ri, rp = near["i"].astype(np.int64), near["j"].astype(np.int64)
                 nu = ray_u[ri]
-                rel = p_xy[rp] - u_end[nu]
-                along = (rel * u_tan[nu]).sum(1)
-                # One pair per (route, point): the one of the nearest ray sample.
-                nearest = np.clip(np.round(along / step), 0, n_ray[nu] - 1) == ray_k[ri]
-                nu, rp, rel, along = nu[nearest], rp[nearest], rel[nearest], along[nearest]
-                lat_r = np.abs(u_tan[nu, 0] * rel[:, 1] - u_tan[nu, 1] * rel[:, 0])
-                cos_r = (p_dir[rp] * u_tan[nu]).sum(1)
-                keep = (along >= 0) & (cos_r > np.cos(it.opposite_heading))
+                # One pair per (route, point): the one of the nearest ray sample; ahead of
+                # the route's end and not oncoming (one compiled pass, see _ray_pass).
+                along, lat_r, cos_r, keep = _ray_pairs(ri, rp, nu, ray_k, n_ray, p_xy, p_dir,
+                                                       u_end, u_tan, step,
+                                                       np.cos(it.opposite_heading))
                 nu, rp, along, lat_r, cos_r = nu[keep], rp[keep], along[keep], lat_r[keep], cos_r[keep]
                 U = len(routes)
                 e_key = (e_owner // N) * U + ru
@@ -695,6 +694,45 @@ class IDMProposal:
             lead_b[rows] = b_min
             lead_v[rows] = np.where(np.isfinite(b_min), v_min, 0.0)
         return lead_b, lead_v
+
+
+def _ray_pairs(ri, rp, nu, ray_k, n_ray, p_xy, p_dir, u_end, u_tan, step, cos_min):
+    """For the (ray sample ri, path point rp) pairs within reach, on route nu's straight
+    extension: (along [Q] distance past the route's end, lateral offset [Q], cos of the
+    angle path / route [Q], keep [Q]: the pair of the ray sample nearest to the point,
+    ahead of the end, cos above cos_min)."""
+    Q = len(ri)
+    out = np.empty((3, Q))
+    keep = np.empty(Q, bool)
+    if Q:
+        from mps_opt.compiled import launch
+
+        f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+        launch(_ray_pass, (ri, rp, nu, np.ascontiguousarray(ray_k, np.int64),
+                           np.ascontiguousarray(n_ray, np.float64), f64(p_xy), f64(p_dir),
+                           f64(u_end), f64(u_tan), float(step), float(cos_min), out, keep))
+    return out[0], out[1], out[2], keep
+
+
+@numba.njit(cache=True, parallel=True)
+def _ray_pass(ri, rp, nu, ray_k, n_ray, p_xy, p_dir, u_end, u_tan, step, cos_min, out, keep):
+    """:func:`_ray_pairs` per pair, in place in out [3, Q] and keep [Q]: the float64
+    operations of the array form (rel = p - end; along = rel . tan; round half to even,
+    clip to the samples, compare with the pair's sample), in its order."""
+    for q in numba.prange(len(ri)):
+        u = nu[q]
+        p = rp[q]
+        tx = u_tan[u, 0]
+        ty = u_tan[u, 1]
+        rx = p_xy[p, 0] - u_end[u, 0]
+        ry = p_xy[p, 1] - u_end[u, 1]
+        along = rx * tx + ry * ty
+        k = min(max(np.rint(along / step), 0.0), n_ray[u] - 1.0)
+        c = p_dir[p, 0] * tx + p_dir[p, 1] * ty
+        out[0, q] = along
+        out[1, q] = abs(tx * ry - ty * rx)
+        out[2, q] = c
+        keep[q] = (k == ray_k[ri[q]]) and along >= 0 and c > cos_min
 
 
 def _route_points(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarray:

@@ -266,3 +266,47 @@ def test_closed_loop_crossing_without_collision():
                                            (0.0, -29.0, np.pi / 2, 10.0, VEH)])
     assert _closed_loop_gap("idm", sc) > 0.5
     assert _closed_loop_gap("lane_graph", sc) < 0.0
+
+
+def test_compiled_ray_pairs_equal_the_array_form():
+    # the pairs past a route's end, as the array code picked them: nearest ray sample
+    # (round half to even, clipped to the samples), ahead of the end, not oncoming
+    from mps_opt.proposals.idm import _ray_pairs
+
+    rng = np.random.default_rng(5)
+    U, P, Q, step = 40, 300, 20000, 0.5
+    n_ray = rng.integers(1, 30, U).astype(np.float64)
+    u_end = rng.normal(0, 50, (U, 2))
+    ang = rng.uniform(-np.pi, np.pi, U)
+    u_tan = np.stack([np.cos(ang), np.sin(ang)], 1)
+    p_xy = rng.normal(0, 50, (P, 2))
+    a2 = rng.uniform(-np.pi, np.pi, P)
+    p_dir = np.stack([np.cos(a2), np.sin(a2)], 1)
+    ray_u = np.repeat(np.arange(U), n_ray.astype(np.int64))
+    ray_k = np.concatenate([np.arange(int(n)) for n in n_ray])
+    ri = rng.integers(0, len(ray_u), Q)
+    rp = rng.integers(0, P, Q)
+    nu = ray_u[ri]
+    # some points exactly half a sample past a sample (the rounding ties) and behind the end
+    tie = rng.random(Q) < 0.2
+    p_xy_t = p_xy.copy()
+    k = rng.integers(0, 10, Q)
+    sel = np.flatnonzero(tie)
+    pts = u_end[nu[sel]] + u_tan[nu[sel]] * ((k[sel] + 0.5) * step)[:, None]
+    p_xy_t = np.concatenate([p_xy_t, pts])
+    rp[sel] = P + np.arange(len(sel))
+    p_dir_t = np.concatenate([p_dir, u_tan[nu[sel]]])
+    cos_min = np.cos(np.deg2rad(135.0))
+    along, lat, cos, keep = _ray_pairs(ri, rp, nu, ray_k, n_ray, p_xy_t, p_dir_t, u_end,
+                                       u_tan, step, cos_min)
+    rel = p_xy_t[rp] - u_end[nu]
+    a_along = (rel * u_tan[nu]).sum(1)
+    nearest = np.clip(np.round(a_along / step), 0, n_ray[nu] - 1) == ray_k[ri]
+    a_lat = np.abs(u_tan[nu, 0] * rel[:, 1] - u_tan[nu, 1] * rel[:, 0])
+    a_cos = (p_dir_t[rp] * u_tan[nu]).sum(1)
+    a_keep = nearest & (a_along >= 0) & (a_cos > cos_min)
+    assert a_keep.sum() > 100 and (~a_keep).sum() > 100
+    np.testing.assert_array_equal(keep, a_keep)
+    np.testing.assert_array_equal(along, a_along)
+    np.testing.assert_array_equal(lat[keep], a_lat[keep])
+    np.testing.assert_array_equal(cos, a_cos)
