@@ -765,34 +765,53 @@ def _integrate_idm(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
     b [E, P]; s0, delta, b_max [E]; gap0 [E, F] leader rear minus the agent's initial
     front position at each step (m, inf: no leader), v_lead [E, F] (m/s); dt (s).
     Ballistic update: a speed that would turn negative within the step stops the agent
-    there."""
+    there. One compiled pass over (row, parameter set), steps in order (:func:`_idm_pass`)."""
     E, P = v0.shape
     F = gap0.shape[1]
     out = np.empty((E, P, F))
-    s = np.zeros((E, P))
-    v = np.broadcast_to(v_init[:, None], (E, P)).astype(np.float64)
-    root = 2.0 * np.sqrt(a_max * b)
-    s0, delta, b_max = s0[:, None], delta[:, None], b_max[:, None]
-    quartic = bool(np.all(delta == 4.0))   # the usual exponent: two squarings, no pow
-    for k in range(F):
-        gap = gap0[:, k, None] - s
-        dv = v - v_lead[:, k, None]
-        s_star = s0 + np.maximum(v * T + v * dv / root, 0.0)
-        r = v / v0
-        if quartic:
-            r *= r
-            r *= r
-        else:
-            r = r ** delta
-        free = np.maximum(a_max * (1.0 - r), -b)
-        # No leader: gap = inf, so the interaction term is s_star / inf = 0.
-        inter = s_star / np.maximum(gap, 0.1)
-        inter *= inter
-        acc = np.maximum(free - a_max * inter, -b_max)
-        v_new = v + acc * dt
-        stop = v_new < 0
-        ds = np.where(stop, 0.5 * v * v / np.maximum(-acc, 1e-9), 0.5 * (v + v_new) * dt)
-        v = np.maximum(v_new, 0.0)
-        s = s + ds
-        out[..., k] = s
+    if E and P and F:
+        from mps_opt.compiled import launch
+
+        f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+        root = 2.0 * np.sqrt(a_max * b)
+        quartic = bool(np.all(delta == 4.0))   # the usual exponent: two squarings, no pow
+        launch(_idm_pass, (f64(v_init), f64(v0), f64(T), f64(a_max), f64(b), f64(root),
+                           f64(s0), f64(delta), f64(b_max), f64(gap0), f64(v_lead),
+                           float(dt), quartic, out))
     return out
+
+
+@numba.njit(cache=True, parallel=True)
+def _idm_pass(v_init, v0, T, a_max, b, root, s0, delta, b_max, gap0, v_lead, dt, quartic,
+              out):
+    """:func:`_integrate_idm` in place in out [E, P, F], the float64 operations of its
+    array form (kept in the tests) in their order, one (row, parameter set) at a time."""
+    E, P = v0.shape
+    F = gap0.shape[1]
+    for e in numba.prange(E):
+        for p in range(P):
+            s = 0.0
+            v = v_init[e]
+            for k in range(F):
+                gap = gap0[e, k] - s
+                dv = v - v_lead[e, k]
+                s_star = s0[e] + max(v * T[e, p] + v * dv / root[e, p], 0.0)
+                r = v / v0[e, p]
+                if quartic:
+                    r *= r
+                    r *= r
+                else:
+                    r = r ** delta[e]
+                free = max(a_max[e, p] * (1.0 - r), -b[e, p])
+                # No leader: gap = inf, so the interaction term is s_star / inf = 0.
+                inter = s_star / max(gap, 0.1)
+                inter *= inter
+                acc = max(free - a_max[e, p] * inter, -b_max[e])
+                v_new = v + acc * dt
+                if v_new < 0:
+                    ds = 0.5 * v * v / max(-acc, 1e-9)
+                else:
+                    ds = 0.5 * (v + v_new) * dt
+                v = max(v_new, 0.0)
+                s = s + ds
+                out[e, p, k] = s

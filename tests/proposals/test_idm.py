@@ -310,3 +310,57 @@ def test_compiled_ray_pairs_equal_the_array_form():
     np.testing.assert_array_equal(along, a_along)
     np.testing.assert_array_equal(lat[keep], a_lat[keep])
     np.testing.assert_array_equal(cos, a_cos)
+
+
+def _integrate_idm_arrays(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
+    """The array form of idm._integrate_idm (its code before the compiled pass)."""
+    E, P = v0.shape
+    F = gap0.shape[1]
+    out = np.empty((E, P, F))
+    s = np.zeros((E, P))
+    v = np.broadcast_to(v_init[:, None], (E, P)).astype(np.float64)
+    root = 2.0 * np.sqrt(a_max * b)
+    s0, delta, b_max = s0[:, None], delta[:, None], b_max[:, None]
+    quartic = bool(np.all(delta == 4.0))
+    for k in range(F):
+        gap = gap0[:, k, None] - s
+        dv = v - v_lead[:, k, None]
+        s_star = s0 + np.maximum(v * T + v * dv / root, 0.0)
+        r = v / v0
+        if quartic:
+            r *= r
+            r *= r
+        else:
+            r = r ** delta
+        free = np.maximum(a_max * (1.0 - r), -b)
+        inter = s_star / np.maximum(gap, 0.1)
+        inter *= inter
+        acc = np.maximum(free - a_max * inter, -b_max)
+        v_new = v + acc * dt
+        stop = v_new < 0
+        ds = np.where(stop, 0.5 * v * v / np.maximum(-acc, 1e-9), 0.5 * (v + v_new) * dt)
+        v = np.maximum(v_new, 0.0)
+        s = s + ds
+        out[..., k] = s
+    return out
+
+
+@pytest.mark.parametrize("quartic", [True, False])
+def test_compiled_idm_integration_equals_the_array_form(quartic):
+    # leaders close and far, none (inf gap), braking to a stop within a step
+    from mps_opt.proposals.idm import _integrate_idm
+
+    rng = np.random.default_rng(7)
+    E, P, F = 300, 5, 80
+    v_init = rng.uniform(0, 20, E)
+    v0 = rng.uniform(0.5, 25, (E, P))
+    T, a_max, b = rng.uniform(0.5, 2, (E, P)), rng.uniform(0.5, 3, (E, P)), rng.uniform(1, 4, (E, P))
+    s0, b_max = rng.uniform(1, 3, E), rng.uniform(4, 9, E)
+    delta = np.full(E, 4.0) if quartic else rng.uniform(2, 6, E)
+    gap0 = rng.uniform(-2, 80, (E, 1)) + np.linspace(0, 30, F)[None] * rng.uniform(0, 1, (E, 1))
+    gap0[rng.random(E) < 0.3] = np.inf
+    v_lead = rng.uniform(0, 15, (E, F))
+    got = _integrate_idm(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, 0.1)
+    want = _integrate_idm_arrays(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, 0.1)
+    assert np.isfinite(want).all() and (np.diff(want, axis=-1) == 0).any()  # some stopped
+    np.testing.assert_array_equal(got, want)
