@@ -227,8 +227,31 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
         for kind, count in zip(kinds, per_kind):
             counts[kind.value] += int(count)
         counts.update(resolved)  # solves the backend handed to its own fallback
-    return (states[inverse].reshape(K, J, N, F, 4), counts, fallbacks, iterations,
-            int(mult[idx].sum()))
+    return (expand_rows(states, inverse).reshape(K, J, N, F, 4), counts, fallbacks,
+            iterations, int(mult[idx].sum()))
+
+
+def expand_rows(rows: np.ndarray, inverse: np.ndarray) -> np.ndarray:
+    """rows[inverse] ([B, ...] from the distinct rows [U, ...]) by a compiled pass on
+    every core: the array is large (245 MB at K = 32 on the bundled scene) and mostly
+    fresh memory, whose first touch costs more than the copy; split between threads it
+    is touched in parallel. The same values as the fancy index."""
+    from mps_opt.compiled import launch
+
+    src = np.ascontiguousarray(rows).reshape(len(rows), -1)
+    out = np.empty((len(inverse), src.shape[1]), src.dtype)
+    if out.size:
+        launch(_expand_pass, (src, np.ascontiguousarray(inverse, np.int64), out))
+    return out.reshape((len(inverse),) + rows.shape[1:])
+
+
+@numba.njit(cache=True, parallel=True)
+def _expand_pass(src, inverse, out):
+    R = src.shape[1]
+    for b in numba.prange(len(inverse)):
+        s = inverse[b]
+        for r in range(R):
+            out[b, r] = src[s, r]
 
 
 def distinct_rows(keys: np.ndarray):

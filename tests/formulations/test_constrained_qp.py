@@ -269,3 +269,13 @@ def test_distinct_rows_groups_equal_rows_even_when_hashes_collide(monkeypatch):
         np.testing.assert_array_equal(keys[rep[inverse]], keys)
         assert len(rep) == len(np.unique(keys, axis=0))
         assert all(rep[inverse[i]] <= i for i in range(len(keys)))  # the first of each group
+
+
+def test_expand_rows_is_the_fancy_index():
+    from mps_opt.formulations.constrained_qp import expand_rows
+
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(37, 5, 4))
+    inverse = rng.integers(0, 37, 500)
+    np.testing.assert_array_equal(expand_rows(rows, inverse), rows[inverse])
+    assert expand_rows(rows, inverse[:0]).shape == (0, 5, 4)
