@@ -53,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mps_opt.memory import keep_freed_memory
+
+    keep_freed_memory()  # this process's allocator keeps freed pages (see mps_opt.memory)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -228,6 +228,15 @@ def _where(job: Job) -> str:
     return job.path if rec is None else f"{job.path} (record {rec})"
 
 
+def _run_job_in_worker(job: Job, config_dict: dict, out_dir: str, resume: bool = True) -> dict:
+    """run_job in a ray worker, a process of mps-opt's own: its allocator keeps freed
+    pages, as the ``mps-opt`` command's does (see :mod:`mps_opt.memory`)."""
+    from mps_opt.memory import keep_freed_memory
+
+    keep_freed_memory()
+    return run_job(job, config_dict, out_dir, resume)
+
+
 def run_job(job: Job, config_dict: dict, out_dir: str, resume: bool = True) -> dict:
     """Simulate one scenario and write its outputs. Never raises: returns a record."""
     from mps_opt.data.loading import load_scenario
@@ -481,7 +490,7 @@ def _run_ray(jobs, cfg, out, workers, address, resume, progress) -> list[dict]:
                      log_to_driver=False)
         started = True
     try:
-        remote = ray.remote(num_cpus=1)(run_job)
+        remote = ray.remote(num_cpus=1)(_run_job_in_worker)
         refs = [remote.remote(job, cfg, out, resume) for job in jobs]
         index = {ref: i for i, ref in enumerate(refs)}
         records: list[dict | None] = [None] * len(jobs)
