@@ -5,10 +5,11 @@ A run allocates and frees arrays of tens to hundreds of MB per replan (candidate
 scorer passes). glibc returns freed memory to the system (it trims the heap top and
 unmaps large blocks), so the next replan's arrays are fresh pages again, and on the VMs
 measured a first touch of a page costs more than the copy into it. Keeping the heap
-(no trimming below 2 GB of free top, 64 MB padding per extension, large blocks mapped
-from 32 MB) makes the pages reusable: the default run on the bundled scene took about
-10% less wall time (README, "Allocator"). Peak memory is what it was; memory freed after
-the peak stays with the process until it ends.
+(every block from the heap, where glibc would map the large ones; no trimming below 2 GB
+of free top; 64 MB padding per extension; glibc still maps where the heap cannot grow)
+makes the pages reusable: the default run on the bundled scene took 10-15% less wall
+time, constrained_qp about 5% (README, "Allocator"), at the same peak memory. Memory
+freed after the peak stays with the process until it ends.
 
 Skipped where the user set any ``MALLOC_*`` variable (their choice stands), with
 ``MPS_OPT_MALLOC=0``, and off glibc.
@@ -20,9 +21,8 @@ import ctypes
 import os
 import sys
 
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_SETTINGS = ((_M_MMAP_THRESHOLD, 32 << 20), (_M_TRIM_THRESHOLD, (1 << 31) - 1),
-             (_M_TOP_PAD, 64 << 20))
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
+_SETTINGS = ((_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, (1 << 31) - 1), (_M_TOP_PAD, 64 << 20))
 _APPLIED: list[bool] = []
 
 
