@@ -420,26 +420,33 @@ class LaneGraphProposal:
         return np.asarray(s_out, dtype=np.float64), np.asarray(k_out, dtype=np.int64)
 
 
-def _interp_routes(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Points [M, F, 2] at arc lengths s [M, F] (m) along routes [M]; beyond the route's
-    end the last tangent is followed straight, before its start s is clipped to 0.
-    Uses the routes' uniform grids (no search)."""
+def route_grids(idx: MapIndex, route: np.ndarray):
+    """The grids of routes [M], stacked: (G [Q, 2] every used route's grid once, start [M]
+    where route m's grid begins in G, n [M] its grid points, L [M] its length (m), tan
+    [M, 2] its end tangent)."""
     used, inv = np.unique(route, return_inverse=True)
     inv = inv.reshape(-1)
     grids = [idx.routes[r].grid for r in used]
     n = np.array([len(g) for g in grids])
     start = np.concatenate([[0], np.cumsum(n)[:-1]])
-    G = np.concatenate(grids)
-    L = np.array([idx.routes[r].length for r in used])[inv]
-    tan = np.ascontiguousarray(np.stack([idx.routes[r].end_tangent for r in used])[inv],
-                               np.float64)
+    L = np.array([idx.routes[r].length for r in used])
+    tan = np.stack([idx.routes[r].end_tangent for r in used])
+    return np.concatenate(grids), start[inv], n[inv], L[inv], tan[inv]
+
+
+def _interp_routes(idx: MapIndex, route: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Points [M, F, 2] at arc lengths s [M, F] (m) along routes [M]; beyond the route's
+    end the last tangent is followed straight, before its start s is clipped to 0.
+    Uses the routes' uniform grids (no search)."""
+    G, start, n, L, tan = route_grids(idx, route)
+    tan = np.ascontiguousarray(tan, np.float64)
     s = np.ascontiguousarray(s, np.float64)
     out = np.empty(s.shape + (2,))
     if s.size:
         from mps_opt.compiled import launch
 
-        launch(_interp_pass, (np.ascontiguousarray(G, np.float64), start[inv].astype(np.int64),
-                              (n - 2)[inv].astype(np.int64), np.ascontiguousarray(L, np.float64),
+        launch(_interp_pass, (np.ascontiguousarray(G, np.float64), start.astype(np.int64),
+                              (n - 2).astype(np.int64), np.ascontiguousarray(L, np.float64),
                               tan, s, float(GRID_STEP), out))
     return out
 

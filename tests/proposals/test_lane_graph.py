@@ -136,20 +136,15 @@ def test_stops_at_stop_sign_and_stays_stopped():
 
 def _interp_routes_arrays(idx, route, s):
     """The array form of lane_graph._interp_routes (its code before the compiled pass)."""
+    from mps_opt.proposals.lane_graph import route_grids
     from mps_opt.proposals.map_index import GRID_STEP
 
-    used, inv = np.unique(route, return_inverse=True)
-    inv = inv.reshape(-1)
-    grids = [idx.routes[r].grid for r in used]
-    n = np.array([len(g) for g in grids])
-    start = np.concatenate([[0], np.cumsum(n)[:-1]])
-    G = np.concatenate(grids)
-    L = np.array([idx.routes[r].length for r in used])[inv][:, None]
-    tan = np.stack([idx.routes[r].end_tangent for r in used])[inv]
+    G, start, n, L, tan = route_grids(idx, route)
+    L = L[:, None]
     f = np.clip(s, 0.0, L) / GRID_STEP
-    i0 = np.minimum(f.astype(np.int64), (n - 2)[inv][:, None])
+    i0 = np.minimum(f.astype(np.int64), (n - 2)[:, None])
     frac = (f - i0)[..., None]
-    i0 = i0 + start[inv][:, None]
+    i0 = i0 + start[:, None]
     out = G[i0] * (1.0 - frac) + G[i0 + 1] * frac
     out += np.maximum(s - L, 0.0)[..., None] * tan[:, None, :]
     return out
