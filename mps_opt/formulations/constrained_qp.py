@@ -166,8 +166,12 @@ def trajectory_limits(cfg: ConstrainedQPConfig, batch: CandidateBatch, history: 
 
 
 def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
-                      history: SceneHistory, smoothed: np.ndarray):
+                      history: SceneHistory, smoothed):
     """(states [K, J, N, F, 4] frame, status Counter, fallbacks, iterations, qp count).
+
+    ``smoothed``: the unconstrained optima, [K, J, N, F, 4], or a function of flat
+    trajectory indices rows [U] (into [K * J * N]) returning theirs [U, F, 4]; it is then
+    called for the distinct QPs only (see below).
 
     Status counts, fallbacks (trajectories left at the unconstrained optimum because their
     QP failed) and the qp count are per trajectory, except the backends' re-solves
@@ -190,7 +194,10 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
                                                  goals], 1))
     mult = np.bincount(inverse, minlength=len(rep))  # trajectories per distinct QP
     args = trajectory_limits(cfg, batch, history, history.scenario, rows=rep)
-    X0 = np.asarray(smoothed).reshape(-1, F, 4)[rep].astype(np.float64)  # the distinct only
+    if callable(smoothed):
+        X0 = np.asarray(smoothed(rep), np.float64).reshape(len(rep), F, 4)
+    else:
+        X0 = np.asarray(smoothed).reshape(-1, F, 4)[rep].astype(np.float64)  # the distinct only
     c, present = c[rep], present[rep]
     v = None
     if cfg.screen:
@@ -394,14 +401,25 @@ class ConstrainedQP:
             return empty_refinement(K, J, N, F, SolveStatus.SKIPPED)
         batch = prepare(history, proposals, STEP_SECONDS)
         t1 = time.perf_counter()
-        smooth = self.smoother.solve(SmoothingProblem(
-            anchors=batch.anchors, goals=batch.goals,
-            current=np.broadcast_to(batch.current[:, None], (K, J, N, 4)),
-            weights=batch_weights(self.config)))
+        smoothing = [0.0]
+
+        def smooth(rows):
+            """The unconstrained optima of the flat trajectories rows (the distinct QPs
+            only: a third of the trajectories on the bundled scene)."""
+            t = time.perf_counter()
+            cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4)).reshape(-1, 4)
+            res = self.smoother.solve(SmoothingProblem(
+                anchors=np.asarray(batch.anchors).reshape(-1, F, 2)[rows],
+                goals=np.asarray(batch.goals).reshape(-1, 2)[rows], current=cur[rows],
+                weights=batch_weights(self.config)))
+            smoothing[0] += time.perf_counter() - t
+            return res.solution
+
         t2 = time.perf_counter()
         states, counts, fallbacks, iters, nqp = solve_constrained(
-            self.config, self.backend, batch, history, np.asarray(smooth.solution))
+            self.config, self.backend, batch, history, smooth)
         t3 = time.perf_counter()
+        t2 += smoothing[0]  # the stage times: smoothing apart from the QPs
         totals, _ = self.scorer.energies(states, batch, history.scenario)
         E = sum(totals.values())
         E = np.where(unusable_candidates(batch) | ~np.isfinite(E), np.inf, E)

@@ -279,3 +279,26 @@ def test_expand_rows_is_the_fancy_index():
     inverse = rng.integers(0, 37, 500)
     np.testing.assert_array_equal(expand_rows(rows, inverse), rows[inverse])
     assert expand_rows(rows, inverse[:0]).shape == (0, 5, 4)
+
+
+def test_optima_of_the_distinct_rows_only_give_the_same_answers():
+    # refine smooths only the distinct QPs' trajectories (a function of the rows); the
+    # answers equal those from the optima of every trajectory
+    from formulations.bench_core_opt import smoothed_scene
+    from mps_opt.formulations.constrained_qp import solve_constrained
+
+    hist, _, batch, smooth = smoothed_scene(1, 4, F=40)
+    F = batch.shape[3]
+    asked = []
+
+    def rows_only(rows):
+        asked.append(len(rows))
+        return smooth.reshape(-1, F, 4)[rows]
+
+    cfg = ConstrainedQPConfig()
+    backend = registry.get_backend("active_set")
+    a = solve_constrained(cfg, backend, batch, hist, smooth)
+    b = solve_constrained(cfg, backend, batch, hist, rows_only)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1:] == b[1:]
+    assert len(asked) == 1 and asked[0] < int(np.prod(batch.shape[:3]))  # repeats left out
