@@ -20,7 +20,8 @@ a fallback; its status is reported.
 
 A trajectory's QP depends only on its agent, current state, anchors and goal, and joint
 candidates repeat an agent's future often (the bundled scene: about a third of the
-trajectories of a rollout are distinct), so each distinct QP is screened and solved once.
+trajectories of a rollout are distinct), so each distinct QP is smoothed, screened and
+solved once.
 The default backend, ``active_set`` (a compiled dual active set, every answer verified
 on the KKT conditions), pays only for the rows that bind; ``batched_ipm`` (a compiled
 interior point), ``piqp`` and ``clarabel`` give the same optima.
