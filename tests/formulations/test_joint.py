@@ -420,3 +420,34 @@ def test_scp_time_limit_counts_cpu_seconds_not_wall_seconds():
     assert calls > 1 and idle["status"] == "optimal"  # > 0.6 s of wall time per QP
     busy, calls = run(_Waiting(0.6, busy=True))
     assert calls == 1 and busy["status"] == "time_limit"
+
+
+def test_candidate_threads_stop_at_an_error_and_run_no_queued_candidate():
+    # an exception in one candidate reaches the caller; candidates still queued are not run
+    # (Executor.map cancels them when its results are abandoned)
+    import threading
+
+    from mps_opt.formulations._joint import _map_candidates
+
+    started = []
+    gate = threading.Event()
+
+    def fn(w):
+        started.append(w)
+        if w == 0:
+            raise RuntimeError("candidate 0 failed")
+        gate.wait(5.0)
+        return w
+
+    with pytest.raises(RuntimeError, match="candidate 0 failed"):
+        try:
+            _map_candidates(fn, list(range(50)), 2)
+        finally:
+            gate.set()
+    # the pool runs its queue in order: once a task submitted now has run, every candidate
+    # that was not cancelled has started
+    from mps_opt.formulations._joint import _POOLS
+
+    _POOLS[2].submit(lambda: None).result()
+    assert len(started) < 50
+    assert _map_candidates(lambda w: w * w, list(range(7)), 2) == [w * w for w in range(7)]
