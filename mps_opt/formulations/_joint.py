@@ -79,23 +79,28 @@ def overlapping_now(batch: CandidateBatch, k: int) -> dict:
     return dict(zip(zip(iu[hit].tolist(), ju[hit].tolist()), sep[hit].tolist()))
 
 
-_POOLS: dict = {}
+_POOLS: dict = {}  # thread pools by (purpose, size), made once per process
 
 
-def _map_candidates(fn, work: list, threads: int) -> list:
-    """[fn(w) for w in work], by a pool of ``threads`` threads when > 1 (the results in
-    the order of ``work``). The candidates are independent problems and each is refined
-    whole in one thread, so the answers do not depend on the thread count; a backend
-    that releases the GIL (OSQP) then runs on both cores of a 2-core machine while the
-    other thread builds its next QP."""
-    if threads <= 1 or len(work) <= 1:
-        return [fn(w) for w in work]
+def thread_pool(purpose: str, threads: int):
+    """The process's pool of ``threads`` threads for ``purpose``. Each purpose has its
+    own pools: a task of one (a candidate) may wait on tasks of another (its QPs), which
+    would deadlock in a shared pool whose threads are all waiting."""
     from concurrent.futures import ThreadPoolExecutor
 
-    pool = _POOLS.get(threads)
+    key = (purpose, threads)
+    pool = _POOLS.get(key)
     if pool is None:
-        pool = _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="candidate")
-    return list(pool.map(fn, work))
+        pool = _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix=purpose)
+    return pool
+
+
+def thread_map(fn, items: list, threads: int, purpose: str) -> list:
+    """[fn(w) for w in items], in that order, by the ``purpose`` pool of ``threads``
+    threads when > 1 (and more than one item)."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(w) for w in items]
+    return list(thread_pool(purpose, threads).map(fn, items))
 
 
 def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refinement:
@@ -132,8 +137,12 @@ def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refineme
     if skipped:
         counts[SolveStatus.SKIPPED.value] += len(skipped)
     work = [(k, j) for k, j in work if np.isfinite(E0[k, j])]
+    # the candidates are independent problems, each refined whole in one thread: the
+    # answers do not depend on the thread count (a backend that releases the GIL, OSQP,
+    # runs on both cores while the other thread builds its next QP)
     threads = int(getattr(cfg, "candidate_threads", 1))
-    outs = _map_candidates(lambda kj: refine_one(batch, states[kj], *kj), work, threads)
+    outs = thread_map(lambda kj: refine_one(batch, states[kj], *kj), work, threads,
+                      "candidate")
     for (k, j), (X, status, its, info) in zip(work, outs):  # in the order of the work
         counts[SolveStatus(status).value] += 1
         iterations.append(its)

@@ -446,9 +446,6 @@ def limit_clock(qp_threads: int):
     return time.thread_time if qp_threads <= 1 else time.process_time
 
 
-_POOLS: dict = {}
-
-
 class _Solvers:
     """The QP solvers of one candidate's rounds: where the backend offers sessions
     (``session(**options)``, e.g. OSQP: a solver object kept and updated while the QP's
@@ -480,14 +477,9 @@ class _Solvers:
 def _solve_all(solvers: list, qps, threads: int):
     """solvers[c](qps[c]) for every component (a thread pool of ``threads`` when > 1;
     each solver serves one component, so none is shared between threads)."""
-    if threads <= 1 or len(qps) <= 1:
-        return [f(qp) for f, qp in zip(solvers, qps)]
-    from concurrent.futures import ThreadPoolExecutor
+    from mps_opt.formulations._joint import thread_map
 
-    pool = _POOLS.get(threads)
-    if pool is None:
-        pool = _POOLS[threads] = ThreadPoolExecutor(threads)
-    return list(pool.map(lambda fq: fq[0](fq[1]), zip(solvers, qps)))
+    return thread_map(lambda fq: fq[0](fq[1]), list(zip(solvers, qps)), threads, "scp-qp")
 
 
 def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations: int,

@@ -427,7 +427,7 @@ def test_candidate_threads_stop_at_an_error_and_run_no_queued_candidate():
     # (Executor.map cancels them when its results are abandoned)
     import threading
 
-    from mps_opt.formulations._joint import _map_candidates
+    from mps_opt.formulations._joint import thread_map, thread_pool
 
     started = []
     gate = threading.Event()
@@ -441,13 +441,11 @@ def test_candidate_threads_stop_at_an_error_and_run_no_queued_candidate():
 
     with pytest.raises(RuntimeError, match="candidate 0 failed"):
         try:
-            _map_candidates(fn, list(range(50)), 2)
+            thread_map(fn, list(range(50)), 2, "candidate")
         finally:
             gate.set()
     # the pool runs its queue in order: once a task submitted now has run, every candidate
     # that was not cancelled has started
-    from mps_opt.formulations._joint import _POOLS
-
-    _POOLS[2].submit(lambda: None).result()
+    thread_pool("candidate", 2).submit(lambda: None).result()
     assert len(started) < 50
-    assert _map_candidates(lambda w: w * w, list(range(7)), 2) == [w * w for w in range(7)]
+    assert thread_map(lambda w: w * w, list(range(7)), 2, "candidate") == [w * w for w in range(7)]
