@@ -408,10 +408,10 @@ class ConstrainedQP:
             """The unconstrained optima of the flat trajectories rows (the distinct QPs
             only: a third of the trajectories on the bundled scene)."""
             t = time.perf_counter()
-            cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4)).reshape(-1, 4)
+            k, _, n = np.unravel_index(rows, (K, J, N))
             res = self.smoother.solve(SmoothingProblem(
                 anchors=np.asarray(batch.anchors).reshape(-1, F, 2)[rows],
-                goals=np.asarray(batch.goals).reshape(-1, 2)[rows], current=cur[rows],
+                goals=np.asarray(batch.goals).reshape(-1, 2)[rows], current=batch.current[k, n],
                 weights=batch_weights(self.config)))
             smoothing[0] += time.perf_counter() - t
             return res.solution
