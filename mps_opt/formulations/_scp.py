@@ -26,7 +26,11 @@ half-plane row ``n . c + s >= n . e + h(n) + need``, slacks ``s >= 0`` cost
 (smoothing Hessian of each involved agent, block diagonal) is solved by the configured
 backend, per connected component; where the backend offers sessions (OSQP), a component
 with the agents and sparsity pattern of the previous round's is solved by updating that
-round's solver object (warm started), not by a new set-up. The step is accepted when the true merit decreases by at least ``accept_ratio``
+round's solver object (warm started), not by a new set-up. A component that violates
+none of its rows at X and whose agents' smoothing gradient is within
+``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions, so
+X is its answer (with 1e-3, 1,756 of the 3,191 components of a K = 4 run on the bundled
+scene: mostly agents near a road edge or another agent that nothing has moved). The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
 at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
@@ -77,6 +81,10 @@ class SCPSettings(_Strict):
     road_cap: float = Field(3.0, gt=0)  # m: deeper off-road is not pulled back (a far
     # off-road proposal is more likely a car park than a road-keeping error)
     qp_threads: int = Field(1, ge=1)  # component QPs of an iteration solved concurrently
+    # a component that violates none of its rows at X and whose agents' smoothing
+    # gradient is at most this (inf-norm) is at its QP's optimum already: no QP (0: every
+    # component is solved)
+    settled_gradient: float = Field(0.0, ge=0)
 
 
 @dataclass(frozen=True)
@@ -474,6 +482,32 @@ class _Solvers:
         return [keep[a.tobytes()].solve for a in comps]
 
 
+def _settled(X, scene, pairs, road, pl, rl, ncomp: int, q_smooth, weights, tol: float):
+    """[C] components already at their QP's optimum: no row violated at X (a pair row's
+    ``axis . (c_i - c_j) >= h_i + h_j + need``, a road row's box clearance >= need) and
+    every agent's smoothing gradient ``P1 z + q`` at X within ``tol`` (inf-norm). Then X
+    with zero slacks meets the QP's KKT conditions (multipliers zero on its rows and
+    the trust box, ``penalty`` on the slack bounds), so the QP would return X."""
+    pi, pj, pt, paxis, pext = pairs
+    ri, rt, rn, rc, rh = road
+    p = X[..., :2]
+    viol = np.zeros(ncomp, bool)
+    bad = (paxis * (p[pi, pt] - p[pj, pt])).sum(-1) < pext
+    viol[pl[bad]] = True
+    bad = (rn * (p[ri, rt] - rc)).sum(-1) < rh + scene.road_need[ri]
+    viol[rl[bad]] = True
+    F = X.shape[1]
+    P1 = _smoothing_matrices(F, weights)[0]
+    z = X.copy()
+    z[..., :2] -= scene.current[:, None, :2]
+    grad = np.abs((P1 @ z.reshape(len(z), -1).T).T + q_smooth).max(1)  # [N]
+    worst = np.zeros(ncomp)
+    np.maximum.at(worst, pl, grad[pi])
+    np.maximum.at(worst, pl, grad[pj])
+    np.maximum.at(worst, rl, grad[ri])
+    return ~viol & (worst <= tol)
+
+
 def _solve_all(solvers: list, qps, threads: int):
     """solvers[c](qps[c]) for every component (a thread pool of ``threads`` when > 1;
     each solver serves one component, so none is shared between threads)."""
@@ -510,6 +544,17 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         slack_sum = 0.0
         failed = None
         pl, rl = label[pairs[0]], label[road[0]]
+        if s.settled_gradient > 0:
+            keep = ~_settled(X, scene, pairs, road, pl, rl, len(comps), q_smooth, weights,
+                             s.settled_gradient)
+            ids = np.flatnonzero(keep)
+            comps = [comps[c] for c in ids]
+            if not comps:
+                status = SolveStatus.OPTIMAL
+                break
+            remap = np.full(len(keep) + 1, -1)
+            remap[ids] = np.arange(len(ids))
+            pl, rl = remap[pl], remap[rl]
         qps = [_component_qp(X, scene, weights, s, radius, agents, pl == c, rl == c, pairs,
                              road, s.slack_quadratic, q_smooth)
                for c, agents in enumerate(comps)]

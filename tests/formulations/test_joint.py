@@ -449,3 +449,88 @@ def test_candidate_threads_stop_at_an_error_and_run_no_queued_candidate():
     thread_pool("candidate", 2).submit(lambda: None).result()
     assert len(started) < 50
     assert thread_map(lambda w: w * w, list(range(7)), 2, "candidate") == [w * w for w in range(7)]
+
+
+def _real_scp_inputs():
+    from mps_opt.data.agents import sim_agent_indices
+    from mps_opt.data.loading import load_scenario
+    from mps_opt.proposals.lane_graph import LaneGraphProposal
+    from mps_opt.scene import initial_history
+
+    from solvers.common import REAL
+
+    sc = load_scenario(REAL)
+    hist = initial_history(sc, sim_agent_indices(sc), 1)
+    return hist, LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+
+
+def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
+    # every component that _settled leaves out is solved here anyway (clarabel, to high
+    # accuracy): its optimum is the current iterate, up to what a gradient of 1e-3 allows
+    import mps_opt.formulations._scp as S
+    from mps_opt.solvers.registry import get_backend
+
+    hist, props = _real_scp_inputs()
+    rounds = []
+    settled = S._settled
+
+    def record(X, scene, pairs, road, pl, rl, ncomp, q_smooth, weights, tol):
+        flags = settled(X, scene, pairs, road, pl, rl, ncomp, q_smooth, weights, tol)
+        rounds.append((X.copy(), flags, []))
+        return np.zeros_like(flags)  # solve every component
+
+    build = S._component_qp
+
+    def keep_qp(X, scene, weights, s, radius, agents, *rest):
+        qp = build(X, scene, weights, s, radius, agents, *rest)
+        rounds[-1][2].append((agents, qp))
+        return qp
+
+    monkeypatch.setattr(S, "_settled", record)
+    monkeypatch.setattr(S, "_component_qp", keep_qp)
+    build_formulation(SCPConfig(temperature=0.0, settled_gradient=1e-3)).refine(
+        hist, props, np.random.default_rng(0))
+    clarabel = get_backend("clarabel")
+    checked = 0
+    for X, flags, qps in rounds:
+        assert len(flags) == len(qps)
+        for (agents, qp), flag in zip(qps, flags):
+            if not flag:
+                continue
+            res = clarabel.solve(qp)
+            assert res.status.ok
+            x = np.asarray(res.solution).reshape(-1)
+            x0 = qp.initial
+            assert np.all(x0[len(agents) * 4 * X.shape[1]:] == 0)  # no row violated at X
+            obj = lambda v: 0.5 * v @ (qp.P @ v) + qp.q @ v  # noqa: E731
+            # at most this much lower anywhere (measured: 5.6e-7, moves of 0.2 mm at most)
+            assert obj(x0) - obj(x) <= 1e-5
+            assert np.abs(x - x0)[: len(agents) * 4 * X.shape[1]].max() < 1e-3
+            checked += 1
+    assert checked >= 5
+
+
+def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
+    import mps_opt.formulations._scp as S
+
+    hist, props = _real_scp_inputs()
+    solve_all = S._solve_all
+    count = [0]
+
+    def counting(solvers, qps, threads):
+        count[0] += len(qps)
+        return solve_all(solvers, qps, threads)
+
+    monkeypatch.setattr(S, "_solve_all", counting)
+    out = {}
+    for tol in (0.0, 1e-3):
+        count[0] = 0
+        res = build_formulation(SCPConfig(temperature=0.0, settled_gradient=tol)).refine(
+            hist, props, np.random.default_rng(0))
+        out[tol] = (count[0], res.info["candidates"][0])
+    (n0, a), (n1, b) = out[0.0], out[1e-3]
+    assert n1 < n0
+    assert a["status"] == b["status"] == "optimal"
+    tol = SCPConfig().tolerance * (1.0 + abs(a["merit"]))
+    assert abs(a["merit"] - b["merit"]) <= tol
+    assert b["violation"] <= a["violation"] + 1e-3
