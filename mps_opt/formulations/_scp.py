@@ -30,7 +30,7 @@ round's solver object (warm started), not by a new set-up. A component that viol
 none of its rows at X and whose agents' smoothing gradient is within
 ``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions, so
 X is its answer (with 1e-3, 1,756 of the 3,191 components of a K = 4 run on the bundled
-scene: mostly agents near a road edge or another agent that nothing has moved). The step is accepted when the true merit decreases by at least ``accept_ratio``
+scene). The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
 at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
@@ -84,7 +84,7 @@ class SCPSettings(_Strict):
     # a component that violates none of its rows at X and whose agents' smoothing
     # gradient is at most this (inf-norm) is at its QP's optimum already: no QP (0: every
     # component is solved)
-    settled_gradient: float = Field(0.0, ge=0)
+    settled_gradient: float = Field(1e-3, ge=0)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,9 @@ time_limit: 60.0       # CPU s per candidate: a guard only, so that max_iteratio
                        # ends the candidates. CPU seconds still vary by machine: at 10 CPU s
                        # a 2-core AMD VM cut 88 of 256 candidates on an 84-agent scene (an
                        # Intel VM, counting 10 wall-clock s, cut 7)
+settled_gradient: 1.0e-3 # a component that violates none of its rows and whose agents'
+                       # smoothing gradient (inf-norm) is at most this keeps its states
+                       # without a QP: they meet its KKT conditions (0: solve every one)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 candidate_threads: 2   # candidates refined at once, one thread each (same answers for any
