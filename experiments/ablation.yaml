@@ -10,8 +10,9 @@
 # scp / nlp with the other proposal models and constrained_qp's other QP backends are in
 # ablation_extra.yaml (the small scenes).
 # Cost (sums of per-scene wall times; RESULTS.md): scp 78 min and nlp 169 min on a 2-core
-# Intel Xeon VM under load; scp 92, nlp 89 and constrained_qp 5.4 min on a 2-core AMD EPYC
-# VM (two workers, reruns side by side); the other cells 0.5-6 min each.
+# Intel Xeon VM under load; scp 92 (67 since it skips settled components), nlp 89 and
+# constrained_qp 5.4 min on a 2-core AMD EPYC VM (two workers, reruns side by side); the
+# other cells 0.5-6 min each.
 # Challenge settings: 32 rollouts x 80 steps, J = 60 candidates, horizon 80, replanning
 # every 10 steps (1 Hz). ${shared} is --shared DIR or $MPS_OPT_SHARED.
 # To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
