@@ -28,8 +28,8 @@ backend, per connected component; where the backend offers sessions (OSQP), a co
 with the agents and sparsity pattern of the previous round's is solved by updating that
 round's solver object (warm started), not by a new set-up. A component that violates
 none of its rows at X and whose agents' smoothing gradient is within
-``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions, so
-X is its answer (with 1e-3, 1,756 of the 3,191 components of a K = 4 run on the bundled
+``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions up to
+that stationarity residual, so X is its answer within it (with 1e-3, 1,756 of the 3,191 components of a K = 4 run on the bundled
 scene). The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
@@ -486,8 +486,10 @@ def _settled(X, scene, pairs, road, pl, rl, ncomp: int, q_smooth, weights, tol: 
     """[C] components already at their QP's optimum: no row violated at X (a pair row's
     ``axis . (c_i - c_j) >= h_i + h_j + need``, a road row's box clearance >= need) and
     every agent's smoothing gradient ``P1 z + q`` at X within ``tol`` (inf-norm). Then X
-    with zero slacks meets the QP's KKT conditions (multipliers zero on its rows and
-    the trust box, ``penalty`` on the slack bounds), so the QP would return X."""
+    with zero slacks is feasible and meets the QP's KKT conditions (multipliers zero on
+    its rows and the trust box, ``penalty`` on the slack bounds) up to a stationarity
+    residual of ``tol``: the QP's optimum could lower its objective only by what that
+    residual allows (on a real scene at 1e-3: by 5.6e-7 at most, tests)."""
     pi, pj, pt, paxis, pext = pairs
     ri, rt, rn, rc, rh = road
     p = X[..., :2]
