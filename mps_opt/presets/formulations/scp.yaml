@@ -26,7 +26,8 @@ time_limit: 60.0       # CPU s per candidate: a guard only, so that max_iteratio
                        # Intel VM, counting 10 wall-clock s, cut 7)
 settled_gradient: 1.0e-3 # a component that violates none of its rows and whose agents'
                        # smoothing gradient (inf-norm) is at most this keeps its states
-                       # without a QP: they meet its KKT conditions (0: solve every one)
+                       # without a QP: they meet its KKT conditions up to that
+                       # gradient (0: solve every component)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 candidate_threads: 2   # candidates refined at once, one thread each (same answers for any
