@@ -225,19 +225,26 @@ def test_separation_matches_hand_cases():
     assert sep == pytest.approx(0.5)
 
 
-def test_scp_real_scene_leaves_only_logged_overlaps():
+def _real_scene_inputs(rollouts=1, horizon=40, candidates=6, seed=1):
+    """(history, lane-graph proposals) of the real scene of the solver tests."""
     from mps_opt.data.agents import sim_agent_indices
     from mps_opt.data.loading import load_scenario
-    from mps_opt.formulations._boxes import overlapping_pairs
-    from mps_opt.formulations._joint import overlapping_now
     from mps_opt.proposals.lane_graph import LaneGraphProposal
     from mps_opt.scene import initial_history
 
     from solvers.common import REAL
 
     sc = load_scenario(REAL)
-    hist = initial_history(sc, sim_agent_indices(sc), 1)
-    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    hist = initial_history(sc, sim_agent_indices(sc), rollouts)
+    return hist, LaneGraphProposal().propose(hist, horizon, candidates,
+                                             np.random.default_rng(seed))
+
+
+def test_scp_real_scene_leaves_only_logged_overlaps():
+    from mps_opt.formulations._boxes import overlapping_pairs
+    from mps_opt.formulations._joint import overlapping_now
+
+    hist, props = _real_scene_inputs()
     two = build_formulation(TwoStepConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
     form = build_formulation(SCPConfig(temperature=0.0))
     out = form.refine(hist, props, np.random.default_rng(0))
@@ -287,16 +294,7 @@ def test_scp_rounds_reuse_osqp_solvers_with_the_same_quality():
 def test_scp_sessions_give_the_same_answers_on_threads():
     # one session per component, used by one thread at a time: solving the components of
     # a round concurrently changes nothing
-    from mps_opt.data.agents import sim_agent_indices
-    from mps_opt.data.loading import load_scenario
-    from mps_opt.proposals.lane_graph import LaneGraphProposal
-    from mps_opt.scene import initial_history
-
-    from solvers.common import REAL
-
-    sc = load_scenario(REAL)
-    hist = initial_history(sc, sim_agent_indices(sc), 1)
-    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    hist, props = _real_scene_inputs()
     one = build_formulation(SCPConfig(temperature=0.0)).refine(hist, props, np.random.default_rng(0))
     two = build_formulation(SCPConfig(temperature=0.0, qp_threads=2)).refine(
         hist, props, np.random.default_rng(0))
@@ -309,16 +307,7 @@ def test_scp_sessions_give_the_same_answers_on_threads():
 def test_scp_candidates_on_threads_give_the_same_answers_in_the_same_order():
     # each candidate is refined whole in one thread and the results are folded in the
     # order of the candidates: the thread count changes no answer, statistic or order
-    from mps_opt.data.agents import sim_agent_indices
-    from mps_opt.data.loading import load_scenario
-    from mps_opt.proposals.lane_graph import LaneGraphProposal
-    from mps_opt.scene import initial_history
-
-    from solvers.common import REAL
-
-    sc = load_scenario(REAL)
-    hist = initial_history(sc, sim_agent_indices(sc), 2)
-    props = LaneGraphProposal().propose(hist, 30, 4, np.random.default_rng(2))
+    hist, props = _real_scene_inputs(rollouts=2, horizon=30, candidates=4, seed=2)
     out = {}
     for threads in (1, 3):
         cfg = SCPConfig(temperature=1.0, refine_top=2, candidate_threads=threads)
@@ -338,13 +327,7 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
     # raise the merit by more than the stopping tolerance; otherwise the refinement ends
     import mps_opt.formulations._scp as S
     import mps_opt.formulations.scp as SCP_MOD
-    from mps_opt.data.agents import sim_agent_indices
-    from mps_opt.data.loading import load_scenario
     from mps_opt.problems import SolveStatus as St
-    from mps_opt.proposals.lane_graph import LaneGraphProposal
-    from mps_opt.scene import initial_history
-
-    from solvers.common import REAL
 
     per_candidate = []  # per candidate: (merit at the round's start, its end, status, accepted)
     rounds, candidate = S._rounds, SCP_MOD.scp_candidate
@@ -362,9 +345,7 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
 
     monkeypatch.setattr(S, "_rounds", spy_rounds)
     monkeypatch.setattr(SCP_MOD, "scp_candidate", spy_candidate)
-    sc = load_scenario(REAL)
-    hist = initial_history(sc, sim_agent_indices(sc), 1)
-    props = LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
+    hist, props = _real_scene_inputs()
     # one candidate at a time: the spies append to per_candidate in call order
     cfg = SCPConfig(temperature=0.0, refine_top=3, candidate_threads=1)
     build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
@@ -451,26 +432,13 @@ def test_candidate_threads_stop_at_an_error_and_run_no_queued_candidate():
     assert thread_map(lambda w: w * w, list(range(7)), 2, "candidate") == [w * w for w in range(7)]
 
 
-def _real_scp_inputs():
-    from mps_opt.data.agents import sim_agent_indices
-    from mps_opt.data.loading import load_scenario
-    from mps_opt.proposals.lane_graph import LaneGraphProposal
-    from mps_opt.scene import initial_history
-
-    from solvers.common import REAL
-
-    sc = load_scenario(REAL)
-    hist = initial_history(sc, sim_agent_indices(sc), 1)
-    return hist, LaneGraphProposal().propose(hist, 40, 6, np.random.default_rng(1))
-
-
 def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
     # every component that _settled leaves out is solved here anyway (clarabel, to high
     # accuracy): its optimum is the current iterate, up to what a gradient of 1e-3 allows
     import mps_opt.formulations._scp as S
     from mps_opt.solvers.registry import get_backend
 
-    hist, props = _real_scp_inputs()
+    hist, props = _real_scene_inputs()
     rounds = []
     settled = S._settled
 
@@ -513,7 +481,7 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
 def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
     import mps_opt.formulations._scp as S
 
-    hist, props = _real_scp_inputs()
+    hist, props = _real_scene_inputs()
     solve_all = S._solve_all
     count = [0]
 
