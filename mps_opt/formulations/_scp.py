@@ -554,7 +554,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             if not comps:
                 status = SolveStatus.OPTIMAL
                 break
-            remap = np.full(len(keep) + 1, -1)
+            remap = np.full(len(keep), -1)
             remap[ids] = np.arange(len(ids))
             pl, rl = remap[pl], remap[rl]
         qps = [_component_qp(X, scene, weights, s, radius, agents, pl == c, rl == c, pairs,
