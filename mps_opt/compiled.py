@@ -10,6 +10,7 @@ launch holds one process-wide lock; the kernels are parallel inside.
 
 from __future__ import annotations
 
+import os
 import pickle
 import threading
 from contextlib import contextmanager
@@ -18,6 +19,18 @@ import numba
 
 _LAUNCH = threading.Lock()
 _UNCACHED: dict = {}
+
+
+def _fresh_launch_lock() -> None:
+    global _LAUNCH
+    _LAUNCH = threading.Lock()
+
+
+# a forked child (mps_opt.workers) gets a free launch lock: the fork waits for a launch in
+# progress in another thread, and the child's copy of the lock, held by no thread of the
+# child, is replaced
+os.register_at_fork(before=lambda: _LAUNCH.acquire(), after_in_parent=lambda: _LAUNCH.release(),
+                    after_in_child=_fresh_launch_lock)
 
 
 @contextmanager

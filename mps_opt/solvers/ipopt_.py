@@ -36,7 +36,9 @@ direction is not smooth at low speed).
 
 from __future__ import annotations
 
+import os
 import time
+import weakref
 from typing import Literal
 
 import numpy as np
@@ -128,6 +130,20 @@ class _IpoptQPItemSolver:
         return (np.array(sol["x"]).ravel(), _status(stats), int(stats.get("iter_count", 0)))
 
 
+_BACKENDS: "weakref.WeakSet[IpoptBackend]" = weakref.WeakSet()
+
+
+def _keep_inherited_solvers() -> None:
+    # a forked worker (mps_opt.workers) never destroys a solver its parent built: a
+    # CasADi object's destructor removes the files of its compiled code, which the
+    # parent's copy still names (it would warn that it cannot remove them at its exit)
+    for backend in list(_BACKENDS):
+        backend._inherited = list(backend._nlp_cache.values())
+
+
+os.register_at_fork(after_in_child=_keep_inherited_solvers)
+
+
 class IpoptBackend(QPBackendBase):
     name = "ipopt"
     Config = IpoptConfig
@@ -138,6 +154,8 @@ class IpoptBackend(QPBackendBase):
 
         self.config = (config or IpoptConfig()).with_options(options)
         self._nlp_cache: dict[tuple, object] = {}
+        self._inherited: list = []
+        _BACKENDS.add(self)
 
     def solve(self, problem, **kw) -> SolveResult:
         if isinstance(problem, TrajectoryNLP):
