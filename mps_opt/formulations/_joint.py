@@ -10,6 +10,7 @@ result of that candidate.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections import Counter
 
@@ -80,6 +81,8 @@ def overlapping_now(batch: CandidateBatch, k: int) -> dict:
 
 
 _POOLS: dict = {}  # thread pools by (purpose, size), made once per process
+# a forked child (mps_opt.workers) has none of its parent's pool threads: it makes its own
+os.register_at_fork(after_in_child=_POOLS.clear)
 
 
 def thread_pool(purpose: str, threads: int):
@@ -103,12 +106,36 @@ def thread_map(fn, items: list, threads: int, purpose: str) -> list:
     return list(thread_pool(purpose, threads).map(fn, items))
 
 
-def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refinement:
+def candidate_map(fn, work: list, cfg, threads_ok: bool = True, warm: int = 0) -> list:
+    """[fn(w) for w in work] by the workers of ``cfg`` (CandidateWorkersConfig fields;
+    one at a time without them): forked processes (mps_opt.workers) or threads, also
+    where no process can be forked (one at a time where ``threads_ok`` is False: work
+    that must not run in two threads at once). ``warm``: candidates refined here before
+    the fork (mps_opt.workers.fork_map)."""
+    from mps_opt.workers import can_fork, fork_map
+
+    workers = int(getattr(cfg, "candidate_workers", 1))
+    if getattr(cfg, "candidate_pool", "threads") == "processes" and can_fork():
+        return fork_map(fn, work, workers, warm)
+    # threads where processes cannot be forked (see mps_opt.workers.can_fork)
+    return thread_map(fn, work, workers if threads_ok else 1, "candidate")
+
+
+def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
+                   settle=None, threads_ok: bool = True, warm: int = 0) -> Refinement:
     """two_step, then ``refine_one(batch, states [N, F, 4], k, j) -> (states, status,
     iterations, info)`` on the best ``formulation.config.refine_top`` candidates of each
-    rollout, re-score, softmin among the refined. With ``config.candidate_threads`` > 1
-    the candidates are refined by that many threads (``refine_one`` must then be safe to
-    call concurrently); the results are folded in the same order either way."""
+    rollout, re-score, softmin among the refined. The candidates are refined by the
+    workers of the config (:func:`candidate_map`; with threads ``refine_one`` must be
+    safe to call concurrently); the results are folded in the same order either way.
+    ``setup(batch, work)``, if given, runs first, in this process: what the candidates
+    share (built there, it is inherited by forked workers instead of built in each).
+    ``settle(batch, work, states, outs) -> outs``, if given, runs in this process on the
+    workers' results (in the order of ``work``), before they are folded in: work that must
+    not run in a forked worker (the compiled scoring kernels). ``threads_ok`` False: with
+    the threads pool the candidates run one at a time (``refine_one`` is not thread-safe).
+    ``warm``: candidates refined in this process before forked workers start (caches
+    they fill, e.g. compiled kernels, are then inherited)."""
     t0 = time.perf_counter()
     cfg = formulation.config
     K, J, N, F = proposals.anchors.shape[:4]
@@ -137,12 +164,14 @@ def refine_jointly(formulation, history, proposals, rng, refine_one) -> Refineme
     if skipped:
         counts[SolveStatus.SKIPPED.value] += len(skipped)
     work = [(k, j) for k, j in work if np.isfinite(E0[k, j])]
-    # the candidates are independent problems, each refined whole in one thread: the
-    # answers do not depend on the thread count (a backend that releases the GIL, OSQP,
-    # runs on both cores while the other thread builds its next QP)
-    threads = int(getattr(cfg, "candidate_threads", 1))
-    outs = thread_map(lambda kj: refine_one(batch, states[kj], *kj), work, threads,
-                      "candidate")
+    # the candidates are independent problems, each refined whole by one worker: the
+    # answers do not depend on the workers (CandidateWorkersConfig)
+    if setup is not None:
+        setup(batch, work)  # before a fork: what the candidates share is built once
+    outs = candidate_map(lambda kj: refine_one(batch, states[kj], *kj), work, cfg, threads_ok,
+                         warm)
+    if settle is not None:
+        outs = settle(batch, work, states, outs)
     for (k, j), (X, status, its, info) in zip(work, outs):  # in the order of the work
         counts[SolveStatus(status).value] += 1
         iterations.append(its)

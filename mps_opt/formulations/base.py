@@ -13,10 +13,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, ClassVar, Mapping, Protocol, runtime_checkable
+from typing import Any, ClassVar, Literal, Mapping, Protocol, runtime_checkable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AliasChoices, BaseModel, ConfigDict, Field, model_validator
 
 from mps_opt.factors.fields import FieldParams
 from mps_opt.factors.graph import FACTOR_TYPES
@@ -126,6 +126,21 @@ class FieldConfig(_Strict):
     obstacle_neighbors: int = Field(8, ge=1)
     grid_cell: float = Field(1.0, gt=0)
     min_speed: float = Field(FieldParams.min_speed, ge=0)
+
+
+class CandidateWorkersConfig(_Strict):
+    """How the joint formulations (scp, nlp) spread a replan's refined candidates: each
+    candidate is refined whole by one worker and the results are folded in the
+    candidates' order, so the answers do not depend on either setting."""
+
+    # candidates refined at once (``candidate_threads``: the key's earlier name)
+    candidate_workers: int = Field(2, ge=1, validation_alias=AliasChoices(
+        "candidate_workers", "candidate_threads"))
+    # processes: forked workers (mps_opt.workers), each with its own GIL; threads: one
+    # process (the QP solves of OSQP release the GIL, the Python around them does not;
+    # nlp's CasADi is not thread-safe, so nlp on threads runs one at a time). Without
+    # fork (not POSIX, or a daemonic process) they run one at a time in the process.
+    candidate_pool: Literal["processes", "threads"] = "processes"
 
 
 class FormulationConfig(_Strict):

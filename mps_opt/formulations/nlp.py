@@ -36,12 +36,12 @@ from pydantic import Field
 
 from mps_opt.factors.graph import edge_index
 from mps_opt.formulations._joint import refine_jointly, two_step_for
-from mps_opt.formulations.base import FormulationConfig, SolverSlot
+from mps_opt.formulations.base import CandidateWorkersConfig, FormulationConfig, SolverSlot
 from mps_opt.problems import ProblemClass, SolveStatus, TrajectoryNLP
 from mps_opt.scene import STEP_SECONDS
 
 
-class NLPConfig(FormulationConfig):
+class NLPConfig(FormulationConfig, CandidateWorkersConfig):
     name: str = "nlp"
     solver: str = "ipopt"
     smoother: str = "closed_form"
@@ -145,6 +145,7 @@ class NLP:
         self.config = config
         self.backend = backend
         self.two_step = two_step_for(self.config, smoother)
+        self._warmed = False  # a candidate was refined in this process (see refine)
 
     def refine(self, history, proposals, rng: np.random.Generator):
         cfg = self.config
@@ -153,17 +154,34 @@ class NLP:
         def one(batch, X0, k, j):
             nlp = candidate_nlp(cfg, batch, history.scenario, scorer, X0, k, j)
             X, status, iterations, usable, info = self._solve_groups(nlp, X0)
-            if usable:  # never worse than the warm start on the exact energies
-                # warm start and solution scored as two candidates of one batch (one
-                # scorer call; candidates are scored independently)
-                e0, e1 = sum(scorer.energies(np.stack([X0, X])[None], _sub(batch, k, j),
-                                             history.scenario)[0].values())[0]
-                usable = bool(e1 <= e0)
-                info.update(energy_start=float(e0), energy=float(e1))
-            info["fallback"] = not usable
-            return (X if usable else X0), status, iterations, info
+            return X, status, iterations, dict(info, usable=usable)
 
-        return refine_jointly(self, history, proposals, rng, one)
+        def settle(batch, work, states, outs):
+            # in this process, after the candidates' workers: the compiled scoring
+            # kernels must not run in a forked worker (numba's OpenMP layer ends it)
+            done = []
+            for (k, j), (X, status, iterations, info) in zip(work, outs):
+                X0 = states[k, j]
+                usable = info.pop("usable")
+                if usable:  # never worse than the warm start on the exact energies
+                    # warm start and solution scored as two candidates of one batch (one
+                    # scorer call; candidates are scored independently)
+                    e0, e1 = sum(scorer.energies(np.stack([X0, X])[None], _sub(batch, k, j),
+                                                 history.scenario)[0].values())[0]
+                    usable = bool(e1 <= e0)
+                    info.update(energy_start=float(e0), energy=float(e1))
+                info["fallback"] = not usable
+                done.append(((X if usable else X0), status, iterations, info))
+            return done
+
+        # CasADi's functions called from two threads at once crash the process (the
+        # per-term kernels are shared): on threads the candidates run one at a time
+        # the first call refines one candidate here before forking: the per-term kernels
+        # it compiles (once per process) are inherited instead of compiled in each worker
+        warm = 0 if self._warmed else 1
+        self._warmed = True
+        return refine_jointly(self, history, proposals, rng, one, settle=settle,
+                              threads_ok=False, warm=warm)
 
     def _usable(self, res) -> bool:
         stopped = res.status in (SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT)

@@ -7,28 +7,28 @@ refined; the refined ones are re-scored with every factor (the Gaussian f_O and 
 included) and j* is drawn by softmin among them. A candidate whose QPs all fail keeps
 its two_step states (fallback), with the backend's status counted.
 
-The candidates are independent problems: ``candidate_threads`` of them are refined at
-once, each whole in one thread, and their results are folded in the candidates' order,
-so the answers do not depend on the count (OSQP's solves release the GIL; on the bundled
-scene at K = 8 and 32, 2 threads took 21.3 and 83.1 s instead of 28.3 and 110.4 s, rollouts
-identical).
+The candidates are independent problems: ``candidate_workers`` of them are refined at
+once, each whole by one worker, and their results are folded in the candidates' order,
+so the answers do not depend on the count or the pool (``candidate_pool``: forked
+processes, the default, or threads; see
+:class:`~mps_opt.formulations.base.CandidateWorkersConfig`). The road-edge grid and the
+overlapping pairs of each rollout are built before the candidates, in the calling
+process, and inherited by the workers.
 """
 
 from __future__ import annotations
-
-import threading
 
 import numpy as np
 from pydantic import Field
 
 from mps_opt.formulations._joint import overlapping_now, refine_jointly, road_setup, two_step_for
 from mps_opt.formulations._scp import CandidateScene, SCPSettings, scp_candidate
-from mps_opt.formulations.base import FormulationConfig, SolverSlot
+from mps_opt.formulations.base import CandidateWorkersConfig, FormulationConfig, SolverSlot
 from mps_opt.problems import ProblemClass
 from mps_opt.scene import STEP_SECONDS
 
 
-class SCPConfig(FormulationConfig, SCPSettings):
+class SCPConfig(FormulationConfig, SCPSettings, CandidateWorkersConfig):
     """The scp preset: the shared factor settings, the SCP algorithm's knobs
     (:class:`~mps_opt.formulations._scp.SCPSettings`, passed to it as they are) and what
     is refined."""
@@ -40,9 +40,6 @@ class SCPConfig(FormulationConfig, SCPSettings):
     road_agent_types: list[str] = ["vehicle"]
     road_radius: float = Field(5.0, gt=0)
     road_grid_cell: float = Field(1.0, gt=0)
-    # candidates refined at once, one thread each (same answers for any count; OSQP
-    # releases the GIL, so a 2-core machine runs both cores)
-    candidate_threads: int = Field(2, ge=1)
     # options passed to the backend's solve for the subproblems (keys of its config):
     # SCP steps need far less accuracy than the smoothing agreement tests
     qp_options: dict[str, float | int | bool | str] = {"eps_abs": 1e-4, "eps_rel": 1e-4,
@@ -70,15 +67,14 @@ class SCP:
         c = self.config
         weights = c.weights.smoothing(STEP_SECONDS)
         cache: dict = {}
-        lock = threading.Lock()  # candidates may be refined concurrently
+
+        def setup(batch, work):  # shared by the candidates, built before they are refined
+            cache["road"] = road_setup(batch, history, c.road_agent_types, c.road_margin,
+                                       c.road_radius, c.road_grid_cell)
+            for k in sorted({k for k, _ in work}):
+                cache[k] = overlapping_now(batch, k)
 
         def one(batch, X0, k, j):
-            with lock:
-                if "road" not in cache:
-                    cache["road"] = road_setup(batch, history, c.road_agent_types,
-                                               c.road_margin, c.road_radius, c.road_grid_cell)
-                if k not in cache:
-                    cache[k] = overlapping_now(batch, k)
             grid, kept, need = cache["road"]
             scene = CandidateScene(
                 anchors=np.asarray(batch.anchors[k, j], np.float64),
@@ -96,4 +92,4 @@ class SCP:
                     "fallback": out.accepted == 0 and not out.status.ok}
             return out.states, out.status, out.iterations, info
 
-        return refine_jointly(self, history, proposals, rng, one)
+        return refine_jointly(self, history, proposals, rng, one, setup)

@@ -304,22 +304,55 @@ def test_scp_sessions_give_the_same_answers_on_threads():
 
 
 
-def test_scp_candidates_on_threads_give_the_same_answers_in_the_same_order():
-    # each candidate is refined whole in one thread and the results are folded in the
-    # order of the candidates: the thread count changes no answer, statistic or order
-    hist, props = _real_scene_inputs(rollouts=2, horizon=30, candidates=4, seed=2)
-    out = {}
-    for threads in (1, 3):
-        cfg = SCPConfig(temperature=1.0, refine_top=2, candidate_threads=threads)
-        out[threads] = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
-    a, b = out[1], out[3]
-    assert len(a.info["candidates"]) == 4
+def _same_refinement(a, b):
     np.testing.assert_array_equal(a.trajectory, b.trajectory)
     np.testing.assert_array_equal(a.chosen, b.chosen)
     np.testing.assert_array_equal(a.energies, b.energies)
     assert a.status_counts == b.status_counts and a.fallbacks == b.fallbacks
-    drop = lambda c: {k: v for k, v in c.items() if k != "seconds"}  # noqa: E731
+    # everything but the timings ("seconds", "build_seconds")
+    drop = lambda c: {k: v for k, v in c.items() if not k.endswith("seconds")}  # noqa: E731
     assert [drop(c) for c in a.info["candidates"]] == [drop(c) for c in b.info["candidates"]]
+
+
+@pytest.mark.parametrize("pool, workers", [("threads", 3), ("processes", 2)])
+def test_scp_candidate_workers_give_the_same_answers_in_the_same_order(pool, workers):
+    # each candidate is refined whole by one worker (a thread, or a forked process) and
+    # the results are folded in the order of the candidates: the workers change no
+    # answer, statistic or order
+    from mps_opt.workers import can_fork
+
+    if pool == "processes" and not can_fork():
+        pytest.skip("needs fork")
+    hist, props = _real_scene_inputs(rollouts=2, horizon=30, candidates=4, seed=2)
+    out = {}
+    for key, n in (("one", 1), (pool, workers)):
+        cfg = SCPConfig(temperature=1.0, refine_top=2, candidate_workers=n,
+                        candidate_pool=pool)
+        out[key] = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
+    assert len(out["one"].info["candidates"]) == 4
+    _same_refinement(out["one"], out[pool])
+
+
+def test_nlp_candidates_on_forked_workers_give_the_same_answers():
+    # the NLPs are solved in the workers, the exact-energy check of each answer in this
+    # process after them (settle): the same answers, statuses and energies as one by one
+    from mps_opt.formulations.nlp import NLPConfig
+    from mps_opt.workers import can_fork
+
+    if not can_fork():
+        pytest.skip("needs fork")
+    hist, props = _real_scene_inputs(rollouts=2, horizon=30, candidates=4, seed=2)
+    out = {}
+    for pool, n in (("threads", 1), ("processes", 2)):
+        cfg = NLPConfig(temperature=1.0, refine_top=2, candidate_workers=n, candidate_pool=pool)
+        out[pool] = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
+    assert len(out["threads"].info["candidates"]) == 4
+    assert all("energy" in c for c in out["threads"].info["candidates"])
+    _same_refinement(out["threads"], out["processes"])
+
+
+def test_candidate_threads_is_the_earlier_name_of_candidate_workers():
+    assert SCPConfig(candidate_threads=3).candidate_workers == 3
 
 
 def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
@@ -347,7 +380,7 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
     monkeypatch.setattr(SCP_MOD, "scp_candidate", spy_candidate)
     hist, props = _real_scene_inputs()
     # one candidate at a time: the spies append to per_candidate in call order
-    cfg = SCPConfig(temperature=0.0, refine_top=3, candidate_threads=1)
+    cfg = SCPConfig(temperature=0.0, refine_top=3, candidate_workers=1)
     build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
     tol = lambda f: cfg.tolerance * (1.0 + abs(f))  # noqa: E731
     ended_early = 0

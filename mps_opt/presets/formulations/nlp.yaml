@@ -16,3 +16,6 @@ max_cpu_time: 60.0     # CPU s per candidate, shared by its groups (IPOPT counts
                        # solves; at 10 wall-clock s a loaded 2-core VM cut 21 of 256 candidates on an 84-agent scene
 on_max_iterations: use  # a solve stopped by max_iter / max_cpu_time: its iterate is used, or "fallback"
 split_components: true  # one NLP per group of agents linked by pairs (separable objective); false: one NLP
+candidate_workers: 2    # candidates refined at once, each whole by one worker (same answers)
+candidate_pool: processes # forked workers, each with its own GIL; threads: one at a time here
+                       # (CasADi is not safe to call from two threads)

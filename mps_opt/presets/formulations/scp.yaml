@@ -30,8 +30,9 @@ settled_gradient: 1.0e-3 # a component that violates none of its rows and whose 
                        # gradient (0: solve every component)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
-candidate_threads: 2   # candidates refined at once, one thread each (same answers for any
-                       # count; OSQP releases the GIL, so both cores of a 2-core machine work)
+candidate_workers: 2   # candidates refined at once, each whole by one worker (same answers
+                       # for any count or pool)
+candidate_pool: processes # forked workers, each with its own GIL (threads: one process)
 accept_ratio: 0.1
 tolerance: 0.01        # stop when the predicted decrease < tolerance * (1 + merit)
 qp_options:            # passed to the QP backend for the subproblems
