@@ -34,6 +34,7 @@ def run(args) -> int:
     from mps_opt.presets import parse_overrides
     from mps_opt.sim.config import resolve_run_config
     from mps_opt.sim.loop import Simulator
+    from mps_opt.workers import cpu_seconds
 
     entries = [n.strip() for n in (args.formulation or "").split(",") if n.strip()] or [""]
     sims = []
@@ -54,13 +55,13 @@ def run(args) -> int:
         for scenario in iter_scenarios(f):
             first = None
             for config, sim in sims:
-                t0, c0 = time.perf_counter(), time.process_time()
+                t0, c0 = time.perf_counter(), cpu_seconds()
                 _, stats = sim.run(scenario)
                 seconds = time.perf_counter() - t0
                 first = seconds if first is None else first
                 row = {"scenario_id": scenario.scenario_id, "agents": stats.num_agents,
                        "seconds": round(seconds, 3),
-                       "cpu_seconds": round(time.process_time() - c0, 3),
+                       "cpu_seconds": round(cpu_seconds() - c0, 3),
                        "proposal_seconds": round(stats.seconds["proposal"], 3),
                        "refine_seconds": round(stats.seconds["refine"], 3),
                        "score_seconds": round(stats.seconds.get("refine.score", 0.0), 3),
