@@ -18,9 +18,8 @@ the same code on the same data in whichever process runs it.
   as with a thread pool.
 - A worker that dies (killed, out of memory) loses no work: the tasks whose results did
   not come back are run in the calling process, and a warning says how many.
-- Where fork is not available (not POSIX), the caller is a daemonic process (which may
-  not have children) or a Ray process (see :func:`can_fork`), the tasks run in the
-  calling process, in order.
+- Off Linux, in a daemonic process (which may not have children) or a Ray process (see
+  :func:`can_fork`), the tasks run in the calling process, in order.
 
 Module state that a forked child must not inherit as it is (a lock held by a thread of
 the parent, a thread pool whose threads do not exist in the child) is reset in the
@@ -50,10 +49,12 @@ def cpu_seconds() -> float:
 
 
 def can_fork() -> bool:
-    """Whether :func:`fork_map` can use worker processes here: fork exists (POSIX), this
-    process may have children (it is not daemonic) and no Ray runtime is up in it (a Ray
-    process runs gRPC threads, which a fork does not carry over safely)."""
-    if "fork" not in mp.get_all_start_methods() or mp.current_process().daemon:
+    """Whether :func:`fork_map` can use worker processes here: Linux (macOS has fork, but
+    its system libraries are not safe to use in a forked child, which is why Python
+    spawns there by default), this process may have children (it is not daemonic) and no
+    Ray runtime is up in it (a Ray process runs gRPC threads, which a fork does not carry
+    over safely)."""
+    if not sys.platform.startswith("linux") or mp.current_process().daemon:
         return False
     ray = sys.modules.get("ray")
     return not (ray is not None and getattr(ray, "is_initialized", lambda: False)())

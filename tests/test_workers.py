@@ -9,7 +9,7 @@ import pytest
 
 from mps_opt.workers import can_fork, fork_map
 
-pytestmark = pytest.mark.skipif(not can_fork(), reason="needs fork")
+pytestmark = pytest.mark.skipif(not can_fork(), reason="needs forked workers (Linux)")
 
 
 def test_fork_map_gives_the_loop_answers_in_order_from_other_processes():

@@ -138,8 +138,8 @@ class CandidateWorkersConfig(_Strict):
         "candidate_workers", "candidate_threads"))
     # processes: forked workers (mps_opt.workers), each with its own GIL; threads: one
     # process (the QP solves of OSQP release the GIL, the Python around them does not;
-    # nlp's CasADi is not thread-safe, so nlp on threads runs one at a time). Without
-    # fork (not POSIX, or a daemonic process) they run one at a time in the process.
+    # nlp's CasADi is not thread-safe, so nlp on threads runs one at a time). Where no
+    # process can be forked (off Linux, a daemonic or a Ray process) threads are used.
     candidate_pool: Literal["processes", "threads"] = "processes"
 
 
