@@ -68,3 +68,38 @@ def test_forked_ipopt_worker_keeps_the_solvers_it_inherited():
     out = fork_map(lambda w: len(backend._inherited), range(4), 2)
     assert out == [1, 1, 1, 1]
     assert backend._inherited == []
+
+
+def _report_can_fork(queue):
+    queue.put(can_fork())
+
+
+def test_no_forked_workers_from_a_daemonic_process():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    p = ctx.Process(target=_report_can_fork, args=(queue,), daemon=True)
+    p.start()
+    assert queue.get(timeout=30) is False
+    p.join()
+
+
+def test_candidate_map_falls_back_to_threads_where_no_process_can_be_forked(monkeypatch):
+    import threading
+    from types import SimpleNamespace
+
+    import mps_opt.workers as W
+    from mps_opt.formulations._joint import candidate_map
+
+    monkeypatch.setattr(W, "can_fork", lambda: False)
+    cfg = SimpleNamespace(candidate_workers=2, candidate_pool="processes")
+
+    def task(w):
+        return w, os.getpid(), threading.current_thread() is threading.main_thread()
+
+    out = candidate_map(task, list(range(6)), cfg)
+    assert [o[0] for o in out] == list(range(6)) and {o[1] for o in out} == {os.getpid()}
+    assert not any(o[2] for o in out)  # on the candidate threads
+    # threads_ok=False (nlp): one at a time, here
+    assert all(o[2] for o in candidate_map(task, list(range(6)), cfg, threads_ok=False))
