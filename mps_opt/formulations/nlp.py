@@ -174,10 +174,11 @@ class NLP:
                 done.append(((X if usable else X0), status, iterations, info))
             return done
 
-        # CasADi's functions called from two threads at once crash the process (the
-        # per-term kernels are shared): on threads the candidates run one at a time
-        # the first call refines one candidate here before forking: the per-term kernels
-        # it compiles (once per process) are inherited instead of compiled in each worker
+        # threads_ok=False: CasADi's functions called from two threads at once crash the
+        # process (the per-term kernels are shared), so on threads the candidates run one
+        # at a time. warm: the first call refines one candidate here before forking, so
+        # the per-term kernels it compiles (once per process) are inherited instead of
+        # compiled in each worker
         warm = 0 if self._warmed else 1
         self._warmed = True
         return refine_jointly(self, history, proposals, rng, one, settle=settle,
