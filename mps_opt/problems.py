@@ -120,6 +120,10 @@ class QuadraticProgram:
     valid: optional [B...] items to solve; the others get ``initial`` (or zeros) and the
       status SKIPPED.
     initial: optional [B..., n] warm start.
+    initial_dual: optional [B..., m] warm start of the row multipliers, in OSQP's sign
+      convention (negative where the lower bound binds, positive at the upper, zero on
+      inactive rows); backends without a dual warm start ignore it. Those that report
+      multipliers put them in ``extras["dual"]`` in the same convention.
     variable_shape: when set, the first prod(variable_shape) variables are reshaped to
       ``[B..., *variable_shape]`` in the result's ``solution`` (the full x goes to
       ``extras["x"]``); e.g. ``(F, 4)`` for a trajectory.
@@ -138,6 +142,7 @@ class QuadraticProgram:
     P_values: np.ndarray | None = None
     valid: np.ndarray | None = None
     initial: np.ndarray | None = None
+    initial_dual: np.ndarray | None = None
     variable_shape: tuple[int, ...] | None = None
     offset: np.ndarray | None = None
     constant: np.ndarray | None = None
@@ -166,6 +171,9 @@ class QuadraticProgram:
         object.__setattr__(self, "q", q)
         object.__setattr__(self, "l", l)
         object.__setattr__(self, "u", u)
+        if self.initial_dual is not None and np.shape(self.initial_dual)[-1] != m:
+            raise ValueError(f"QuadraticProgram: initial_dual has "
+                             f"{np.shape(self.initial_dual)[-1]} values per item, A has {m} rows")
         if self.A_values is not None and np.shape(self.A_values)[-1] != A.nnz:
             raise ValueError(f"QuadraticProgram: A_values has {np.shape(self.A_values)[-1]} "
                              f"values per item, A has {A.nnz} nonzeros")
@@ -181,15 +189,16 @@ class QuadraticProgram:
     @property
     def batch_shape(self) -> tuple[int, ...]:
         shapes = [self.q.shape[:-1], self.l.shape[:-1], self.u.shape[:-1]]
-        for extra in (self.A_values, self.P_values, self.valid, self.initial):
+        for extra in (self.A_values, self.P_values, self.valid, self.initial,
+                      self.initial_dual):
             if extra is not None:
                 shapes.append(np.shape(extra)[:-1] if extra is not self.valid
                               else np.shape(extra))
         return np.broadcast_shapes(*shapes)
 
     def item(self, name: str, flat_index: int) -> np.ndarray | None:
-        """The vector ``name`` (q, l, u, A_values, P_values, initial) of one batch item,
-        broadcasting the unbatched ones."""
+        """The vector ``name`` (q, l, u, A_values, P_values, initial, initial_dual) of one
+        batch item, broadcasting the unbatched ones."""
         a = getattr(self, name)
         if a is None:
             return None

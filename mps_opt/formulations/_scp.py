@@ -26,9 +26,10 @@ half-plane row ``n . c + s >= n . e + h(n) + need``, slacks ``s >= 0`` cost
 (smoothing Hessian of each involved agent, block diagonal) is solved by the configured
 backend, per connected component; where the backend offers sessions (OSQP), a component
 with the agents and sparsity pattern of the previous round's is solved by updating that
-round's solver object (warm started), not by a new set-up. A component that violates
-none of its rows at X and whose agents' smoothing gradient is within
-``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions up to
+round's solver object (warm started), not by a new set-up; one whose rows changed is set
+up anew, with the multipliers its rows last had (``_Solvers``) as the starting duals. A
+component that violates none of its rows at X and whose agents' smoothing gradient is
+within ``settled_gradient`` is not solved: X with zero slacks meets its QP's KKT conditions up to
 that stationarity residual, so X is its answer within it (with 1e-3, 1,756 of the 3,191 components of a K = 4 run on the bundled
 scene). The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
@@ -334,11 +335,13 @@ def _csc(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape) -> sp.csc_
 
 def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings,
                   radius: float, agents: np.ndarray, pm: np.ndarray, rm: np.ndarray,
-                  pairs, road, slack_weight: float, q_smooth: np.ndarray):
+                  pairs, road, slack_weight: float, q_smooth: np.ndarray,
+                  initial_dual: np.ndarray | None = None):
     """The convexified QP of one component (agents [na]; pm, rm: its pair and road rows
     among ``pairs`` and ``road``); variables: their states (positions local to s^0,
     layout of mps_opt.lowering), then one slack per row. q_smooth [N, 4F]: see
-    :func:`smoothing_linear_terms`.
+    :func:`smoothing_linear_terms`; initial_dual [m]: the QP's ``initial_dual`` (rows as
+    :func:`_row_keys` names them).
 
     Rows: pair rows, road rows (each with its slack), slack >= 0, then the trust box of
     every position (agent, step, axis)."""
@@ -381,7 +384,28 @@ def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSet
     # (A x0)[:ns] sums the same entries in the same order as A[:ns] @ x0, without the
     # row slicing
     x0[na * nv:] = np.maximum(l[:ns] - (A @ x0)[:ns], 0.0)
-    return QuadraticProgram(P=P, q=q, A=A, l=l, u=u, initial=x0)
+    return QuadraticProgram(P=P, q=q, A=A, l=l, u=u, initial=x0, initial_dual=initial_dual)
+
+
+def _row_keys(N: int, F: int, agents: np.ndarray, pairs, road, pm, rm) -> np.ndarray:
+    """[m] an integer per row of :func:`_component_qp`'s QP that names what the row
+    constrains, the same in every QP of the candidate: (kind, i, j, t, axis) with kind 0 a
+    pair row (i, j, t), 1 a road row (i, t), 2 and 3 their slacks' bounds, 4 the trust
+    box of agent i's position axis at t. A row of a later QP with the same key is the
+    same constraint at a new linearization point."""
+    pi, pj, pt = pairs[0][pm], pairs[1][pm], pairs[2][pm]
+    ri, rt = road[0][rm], road[1][rm]
+
+    def key(kind, i, j, t, axis):
+        return (((kind * N + i) * N + j) * F + t) * 2 + axis
+
+    z = np.zeros(len(ri), np.int64)
+    steps = np.tile(np.repeat(np.arange(F), 2), len(agents))  # trust rows: agent, step, axis
+    return np.concatenate([
+        key(0, pi, pj, pt, 0), key(1, ri, z, rt, 0), key(2, pi, pj, pt, 0),
+        key(3, ri, z, rt, 0),
+        key(4, np.repeat(agents, 2 * F), 0, steps, np.tile([0, 1], len(agents) * F))]
+    ).astype(np.int64)
 
 
 def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeights,
@@ -461,12 +485,46 @@ class _Solvers:
     from one round to the next (a rejected step keeps the linearization point and only
     shrinks the trust box; between accepted steps most components keep their agents and
     rows); else ``backend.solve`` per QP. Looked up on the backend's class: a wrapper
-    that forwards attributes to an inner backend (``faulty``) must not be bypassed."""
+    that forwards attributes to an inner backend (``faulty``) must not be bypassed.
+
+    Also the last multipliers of every row the candidate's QPs have had (by
+    :func:`_row_keys`; from backends that report them, ``extras["dual"]``): a QP gets
+    those of its rows as ``initial_dual``. A component whose rows changed (a pair came
+    within reach, components merged) needs a new set-up, and its duals would otherwise
+    start at zero: on the bundled scene such QPs took 82-98 ADMM iterations on average
+    against 12 for the updates, which keep theirs."""
 
     def __init__(self, backend, qp_options: dict):
         self.backend, self.qp_options = backend, qp_options
         self._session = getattr(type(backend), "session", None)
         self._by_agents: dict = {}
+        self._keys = np.zeros(0, np.int64)  # sorted row keys with a known multiplier
+        self._duals = np.zeros(0)
+
+    def initial_dual(self, keys: np.ndarray) -> np.ndarray | None:
+        """[m] the last multipliers of rows ``keys`` (0 for rows not seen), None when
+        none was seen."""
+        if not len(self._keys) or not len(keys):
+            return None
+        at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        hit = self._keys[at] == keys
+        return np.where(hit, self._duals[at], 0.0) if hit.any() else None
+
+    def remember(self, keys: np.ndarray, dual) -> None:
+        """Keep the multipliers ``dual`` [m] of rows ``keys`` (replacing older ones)."""
+        if dual is None or not len(keys):
+            return
+        dual = np.asarray(dual, dtype=np.float64).reshape(-1)
+        if len(self._keys):
+            at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+            old = self._keys[at] == keys
+            self._duals[at[old]] = dual[old]
+            keys, dual = keys[~old], dual[~old]
+            if not len(keys):
+                return
+            keys, dual = np.concatenate([self._keys, keys]), np.concatenate([self._duals, dual])
+        order = np.argsort(keys, kind="stable")
+        self._keys, self._duals = keys[order], dual[order]
 
     def round(self, comps: list[np.ndarray]) -> list:
         """The solve function of each component of a round (sessions of the previous
@@ -557,13 +615,18 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             remap = np.full(len(keep), -1)
             remap[ids] = np.arange(len(ids))
             pl, rl = remap[pl], remap[rl]
+        keys = [_row_keys(len(X), F, agents, pairs, road, pl == c, rl == c)
+                for c, agents in enumerate(comps)]
         qps = [_component_qp(X, scene, weights, s, radius, agents, pl == c, rl == c, pairs,
-                             road, s.slack_quadratic, q_smooth)
-               for c, agents in enumerate(comps)]
+                             road, s.slack_quadratic, q_smooth, solvers.initial_dual(k))
+               for (c, agents), k in zip(enumerate(comps), keys)]
         # the components are independent QPs: solved concurrently (the backends release
         # the GIL), read in order with the same stop-at-the-first-failure rule
         results = _solve_all(solvers.round(comps), qps, s.qp_threads)
         reused += sum(bool(r.extras.get("reused")) for r in results)
+        for k, res in zip(keys, results):
+            if res.status.ok:
+                solvers.remember(k, res.extras.get("dual"))
         for agents, qp, res in zip(comps, qps, results):
             x = np.asarray(res.solution).reshape(-1)
             if not res.status.ok or not np.isfinite(x).all():

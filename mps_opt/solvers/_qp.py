@@ -41,7 +41,10 @@ def overall_status(statuses) -> SolveStatus:
 
 
 class ItemSolver(Protocol):
-    """Solves items of one pattern. Created per thread (solver objects are stateful)."""
+    """Solves items of one pattern. Created per thread (solver objects are stateful).
+
+    One that sets ``duals = True`` also takes ``y0`` (the item's ``initial_dual``, or
+    None) and leaves the multipliers of its last solve in ``last_dual`` [m]."""
 
     def solve_item(self, q, l, u, A_values, P_values, x0) -> tuple[np.ndarray | None, SolveStatus, int]: ...
 
@@ -76,22 +79,30 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
         statuses[b] = SolveStatus.INVALID_INPUT
     iters = np.zeros(B, int)
     todo = np.flatnonzero(valid & finite)
+    duals: list = []  # [B, m] multipliers, where the backend reports them (ItemSolver)
 
     def run_chunk(idx: np.ndarray) -> None:
         if len(idx) == 0:
             return
         solver = make_solver()
+        with_duals = getattr(solver, "duals", False)
+        if with_duals and not duals:
+            duals.append(np.zeros((B, qp.num_constraints)))
         prev = None
         for b in idx:
             x0 = qp.item("initial", b) if qp.initial is not None else prev
+            kw = {"y0": qp.item("initial_dual", b)} if with_duals else {}
             try:
                 xb, st, it = solver.solve_item(qp.item("q", b), qp.item("l", b), qp.item("u", b),
-                                               qp.item("A_values", b), qp.item("P_values", b), x0)
+                                               qp.item("A_values", b), qp.item("P_values", b), x0,
+                                               **kw)
             except Exception:  # noqa: BLE001 - a backend failure is a status, never a crash
                 xb, st, it = None, SolveStatus.NUMERICAL_ERROR, 0
             if xb is not None and np.isfinite(xb).all():
                 x[b] = xb
                 prev = xb
+                if with_duals:
+                    duals[0][b] = solver.last_dual
             elif st.ok:
                 st = SolveStatus.NUMERICAL_ERROR
             statuses[b] = st
@@ -106,7 +117,8 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
         for c in chunks:
             run_chunk(c)
 
-    return qp_result(qp, x, statuses, iters, todo, batch, start, backend)
+    extras = {"dual": duals[0].reshape(batch + (qp.num_constraints,))} if duals else {}
+    return qp_result(qp, x, statuses, iters, todo, batch, start, backend, **extras)
 
 
 def qp_result(qp, x: np.ndarray, statuses, iters: np.ndarray, todo: np.ndarray,

@@ -13,7 +13,8 @@ splits the batch over a thread pool with one solver object per thread.
 related QPs (the rounds of an SCP): a QP with the sparsity pattern of the previous one is
 an ``update`` of the vectors and matrix values, warm started from the given initial x
 and the previous duals, instead of a new set-up (no new symbolic factorization, and the
-adapted rho and the duals carry over).
+adapted rho and the duals carry over). A QP of a new pattern is set up with the rho the
+previous one adapted to, and ``QuadraticProgram.initial_dual`` warm-starts its duals.
 """
 
 from __future__ import annotations
@@ -141,7 +142,14 @@ class _OsqpItemSolver:
         self._P = U if self._pending_P is not None else self._P
         self._A = qp.A if self._pending_A is not None else self._A
 
-    def solve_item(self, q, l, u, A_values, P_values, x0):
+    duals = True  # takes y0, leaves last_dual (mps_opt.solvers._qp.ItemSolver)
+
+    def rho(self) -> float | None:
+        """The ADMM step size rho the solver object has now (adapted during its solves);
+        None before the first solve."""
+        return None if self._solver is None else float(self._solver._solver.get_settings().rho)
+
+    def solve_item(self, q, l, u, A_values, P_values, x0, y0=None):
         if self._solver is None:
             P, A = self._P, self._A
             if P_values is not None:
@@ -165,9 +173,12 @@ class _OsqpItemSolver:
                 kw["Px"] = np.asarray(P_values, float)
             self._solver.update(**kw)
         self._pending_A = self._pending_P = None
-        if x0 is not None:
-            self._solver.warm_start(x=x0)
+        if x0 is not None or y0 is not None:
+            # OSQP's warm_start sets only what it is given: without y0 the duals stay
+            # those of the previous solve (zeros after a set-up)
+            self._solver.warm_start(x=x0, y=y0)
         res = self._solver.solve(raise_error=False)
+        self.last_dual = np.array(res.y, dtype=float)
         return np.array(res.x, dtype=float), _status(res.info.status_val), int(res.info.iter)
 
 
@@ -195,9 +206,13 @@ class OsqpBackend(QPBackendBase):
 class OsqpSession:
     """Solves a sequence of unbatched QPs with one OSQP object while their sparsity
     pattern stays the same (``update`` of q, l, u and the changed matrix values, warm
-    started from ``qp.initial`` and the previous duals); a QP of another pattern gets a
-    new set-up. A failed solve drops the object (its iterates are no warm start). Not
-    shared between threads. ``reused``: the solves that were updates."""
+    started from ``qp.initial`` and the previous duals, or ``qp.initial_dual`` where
+    given); a QP of another pattern gets a new set-up, with the rho that the previous
+    solve adapted to and ``qp.initial_dual`` (the caller maps the previous duals onto
+    the new rows: only it knows which rows are the same constraint). A failed solve
+    drops the object (its iterates are no warm start). Not shared between threads.
+    ``reused``: the solves that were updates. The multipliers of each solve are in the
+    result's ``extras["dual"]``."""
 
     name = "osqp"
 
@@ -215,6 +230,10 @@ class OsqpSession:
         reuse = item is not None and item.same_pattern(qp)
         if reuse:
             item.retarget(qp)
+        elif item is not None and item.rho() is not None:
+            # a new pattern (rows came or went): start from the rho that the previous
+            # QP's solve adapted to, not from the configured one
+            item = _OsqpItemSolver(qp, self.config.with_options({"rho": item.rho()}))
         else:
             item = _OsqpItemSolver(qp, self.config)
         res = solve_qp_batched(qp, lambda: item, 1, self.name)

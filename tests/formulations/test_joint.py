@@ -378,13 +378,15 @@ def test_scp_heading_rounds_stop_when_the_refresh_changes_little(monkeypatch):
 
     monkeypatch.setattr(S, "_rounds", spy_rounds)
     monkeypatch.setattr(SCP_MOD, "scp_candidate", spy_candidate)
-    hist, props = _real_scene_inputs()
+    # 12 candidates: the rule fires on a few (two here; it needs a round that converged
+    # and a refresh that changes the merit by little)
+    hist, props = _real_scene_inputs(rollouts=2, candidates=6)
     # one candidate at a time: the spies append to per_candidate in call order
-    cfg = SCPConfig(temperature=0.0, refine_top=3, candidate_workers=1)
+    cfg = SCPConfig(temperature=0.0, refine_top=6, candidate_workers=1)
     build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
     tol = lambda f: cfg.tolerance * (1.0 + abs(f))  # noqa: E731
     ended_early = 0
-    assert len(per_candidate) == 3
+    assert len(per_candidate) == 12
     for calls, out in per_candidate:
         for (_, f_end, status, _), (f_start, *_) in zip(calls, calls[1:]):
             if status == St.OPTIMAL:
@@ -535,3 +537,46 @@ def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
     tol = SCPConfig().tolerance * (1.0 + abs(a["merit"]))
     assert abs(a["merit"] - b["merit"]) <= tol
     assert b["violation"] <= a["violation"] + 1e-3
+
+
+def test_scp_row_keys_name_each_row_once_and_carry_duals_to_new_set_ups(monkeypatch):
+    import mps_opt.formulations._scp as S
+
+    hist, props = _real_scene_inputs()
+    keys_of, qps = [], []
+    row_keys, build = S._row_keys, S._component_qp
+
+    def keep_keys(*a):
+        keys_of.append(row_keys(*a))
+        return keys_of[-1]
+
+    def keep_qp(*a):
+        qps.append(build(*a))
+        return qps[-1]
+
+    monkeypatch.setattr(S, "_row_keys", keep_keys)
+    monkeypatch.setattr(S, "_component_qp", keep_qp)
+    build_formulation(SCPConfig(temperature=0.0, candidate_workers=1)).refine(
+        hist, props, np.random.default_rng(0))
+    assert len(keys_of) == len(qps) > 10
+    warm = 0
+    for keys, qp in zip(keys_of, qps):
+        assert len(keys) == qp.num_constraints == len(np.unique(keys))
+        if qp.initial_dual is not None:
+            warm += 1
+            assert qp.initial_dual.shape == (qp.num_constraints,)
+    assert warm > 0
+
+
+def test_scp_dual_memory_keeps_the_last_multiplier_of_each_row():
+    from mps_opt.formulations._scp import _Solvers
+    from mps_opt.solvers.registry import get_backend
+
+    mem = _Solvers(get_backend("osqp"), {})
+    assert mem.initial_dual(np.array([3, 1])) is None  # nothing seen yet
+    mem.remember(np.array([9, 2, 5]), np.array([-1.0, -2.0, 0.5]))
+    np.testing.assert_array_equal(mem.initial_dual(np.array([5, 7, 9])), [0.5, 0.0, -1.0])
+    mem.remember(np.array([7, 9]), np.array([-3.0, -4.0]))  # 9 replaced, 7 added
+    np.testing.assert_array_equal(mem.initial_dual(np.array([2, 7, 9, 100])),
+                                  [-2.0, -3.0, -4.0, 0.0])
+    assert mem.initial_dual(np.array([0, 4, 100])) is None  # none of these seen

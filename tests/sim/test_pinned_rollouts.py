@@ -62,8 +62,9 @@ def test_rollouts_are_pinned(formulation, solver, proposal):
     # an AMD EPYC (AVX2) the file written on an Intel Xeon differed by up to 1.9e-6 m
     # (gauss_newton, a few of 1800 values at |x| ~ 2650 m: reassociated sums amplified by
     # an iterative solver's stopping test over 20 closed-loop steps). 1e-5 m absorbs that
-    # and still fails on any behavioural change seen so far (the smallest, OSQP warm
-    # starts in scp, moved the rollouts by 7.2e-4 m).
+    # and still fails on any behavioural change seen so far (the smallest, scp's
+    # component QPs of a new pattern warm-started with the duals of their rows, moved the
+    # rollouts by 1.4e-5 m; OSQP warm starts in scp before it by 7.2e-4 m).
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-5)
 
 

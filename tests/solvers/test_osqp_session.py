@@ -116,3 +116,59 @@ def test_scp_solvers_do_not_bypass_a_wrapper_backend():
     solve, = _Solvers(get_backend("osqp"), {}).round([np.arange(2)])
     res = solve(qp)
     assert res.status == SolveStatus.OPTIMAL and np.isfinite(res.solution).all()
+
+
+def _kkt_residual(qp: QuadraticProgram, x, y) -> float:
+    """inf-norm of P x + q + A'y (OSQP's sign convention for y): zero at an optimum."""
+    return float(np.abs(qp.P @ x + qp.q + qp.A.T @ y).max())
+
+
+def test_duals_are_reported_in_osqps_convention():
+    qp = _qp()
+    for res in (_fresh(qp), get_backend("osqp").session(**OPTS).solve(qp)):
+        x, y = np.asarray(res.solution), res.extras["dual"]
+        assert y.shape == (qp.num_constraints,)
+        assert _kkt_residual(qp, x, y) < 1e-5
+        rows = qp.num_constraints - qp.num_variables
+        assert (y[:rows] <= 1e-9).all()  # G x >= g: only the lower bound can bind
+
+
+def _first_and_fewer_rows(seed):
+    """A QP and the same QP without its last general row: another pattern."""
+    first = _qp(seed=seed, rows=7)
+    rows = first.num_constraints - first.num_variables
+    keep = np.r_[0:rows - 1, rows:first.num_constraints]
+    A = first.A[keep]
+    A.sort_indices()
+    return first, dataclasses.replace(first, A=A, l=first.l[keep], u=first.u[keep]), keep
+
+
+def test_a_new_pattern_starts_from_the_adapted_rho_and_the_given_duals():
+    # after the first QP, a QP of another pattern (one row fewer) is a new set-up; it
+    # starts from the rho the first solve adapted to, and from initial_dual (the first's
+    # duals on the rows it kept, as the SCP maps them by row identity). Each lowers the
+    # iterations here (OSQP is deterministic: these counts are reproducible), to the
+    # same answer
+    first, second, keep = _first_and_fewer_rows(seed=4)
+    cold = get_backend("osqp").session(**OPTS).solve(second)
+    rho_only = get_backend("osqp").session(**OPTS)
+    rho_only.solve(first)
+    rho_only = rho_only.solve(second)
+    session = get_backend("osqp").session(**OPTS)
+    y = session.solve(first).extras["dual"]
+    warm = session.solve(dataclasses.replace(second, initial_dual=y[keep]))
+    for res in (rho_only, warm):
+        assert not res.extras["reused"] and res.status == SolveStatus.OPTIMAL
+        _close(res, cold)
+    assert warm.iterations < rho_only.iterations <= cold.iterations
+    first, second, keep = _first_and_fewer_rows(seed=2)
+    cold = get_backend("osqp").session(**OPTS).solve(second)
+    session = get_backend("osqp").session(**OPTS)
+    session.solve(first)
+    assert session.solve(second).iterations < cold.iterations  # the rho alone
+
+
+def test_initial_dual_must_have_one_value_per_row():
+    qp = _qp()
+    with pytest.raises(ValueError, match="initial_dual"):
+        dataclasses.replace(qp, initial_dual=np.zeros(qp.num_constraints + 1))
