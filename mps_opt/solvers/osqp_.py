@@ -73,19 +73,32 @@ def _algebra() -> str:
     return _ALGEBRA[0]
 
 
-_DEFAULT_RHO: list = []
-
-
-def _default_rho() -> float:
-    """OSQP's default rho (what a set-up without one uses), looked up once."""
-    if not _DEFAULT_RHO:
-        import osqp
-
-        ext = osqp.OSQP(algebra=_algebra()).ext
-        settings = ext.OSQPSettings()
-        ext.osqp_set_default_settings(settings)
-        _DEFAULT_RHO.append(float(settings.rho))
-    return _DEFAULT_RHO[0]
+def _set_up(solver, P, q, A, l, u, settings: dict) -> None:
+    """``solver.setup(P, q, A, l, u, **settings)`` of OSQP 1.1's interface (pinned in
+    pyproject.toml), less two costs that a sequence of small set-ups pays each time
+    (on the bundled scene's SCP QPs 0.6 ms and more of a 3 ms set-up):
+    - its check that P has no entries below the diagonal, a COO round trip of P; P here
+      is an upper triangle already (``upper_triangle``);
+    - its ``update_rho`` after a set-up given a rho, which factorizes the KKT matrix a
+      second time, with the rho the first factorization used already.
+    The same solver object results: the data, settings and derivative cache of
+    ``setup``. Bounds are clipped to OSQP's infinity as there."""
+    inf = solver.constant("OSQP_INFTY")
+    m, n = A.shape[0], P.shape[0]
+    for M in (P, A):
+        if not M.has_sorted_indices:
+            M.sort_indices()
+    l, u = np.maximum(l, -inf), np.minimum(u, inf)
+    solver._derivative_cache.update({"P": P, "q": q, "A": A, "l": l, "u": u})
+    solver.m, solver.n = m, n
+    ext = solver.ext
+    solver.settings = ext.OSQPSettings()
+    ext.osqp_set_default_settings(solver.settings)
+    solver.update_settings(**settings)  # before the solver exists: settings fields only
+    solver._solver = solver.raises_error(
+        ext.OSQPSolver, ext.CSC(P.astype(np.float64)), q.astype(np.float64),
+        ext.CSC(A.astype(np.float64)), l.astype(np.float64), u.astype(np.float64), m, n,
+        solver.settings)
 
 
 class _OsqpItemSolver:
@@ -102,10 +115,6 @@ class _OsqpItemSolver:
             scaling=cfg.scaling)
         if cfg.time_limit > 0:
             self._settings["time_limit"] = cfg.time_limit
-        if cfg.rho == _default_rho():
-            # the interface refactorizes the KKT matrix after every set-up that is given a
-            # rho (update_rho), to the same factor where rho is OSQP's default anyway
-            del self._settings["rho"]
         self._osqp = osqp
         self._solver = None
         self._m = qp.num_constraints
@@ -157,7 +166,7 @@ class _OsqpItemSolver:
             if A_values is not None:
                 A = A.copy(); A.data = np.asarray(A_values, float)
             solver = self._osqp.OSQP(algebra=_algebra())
-            solver.setup(P, q, A, l, u, **self._settings)
+            _set_up(solver, P, q, A, l, u, self._settings)
             self._solver = solver
         else:
             kw = dict(q=q)

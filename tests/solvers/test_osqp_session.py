@@ -172,3 +172,29 @@ def test_initial_dual_must_have_one_value_per_row():
     qp = _qp()
     with pytest.raises(ValueError, match="initial_dual"):
         dataclasses.replace(qp, initial_dual=np.zeros(qp.num_constraints + 1))
+
+
+def test_the_lean_set_up_is_osqps_set_up(monkeypatch):
+    # _set_up skips two costs of the interface's setup (a check on P, a second
+    # factorization for a given rho): the same sequence of solves, bit for bit, as with
+    # the interface's own setup, for the configured rho and for an adapted one
+    import mps_opt.solvers.osqp_ as O
+
+    def run():
+        out = []
+        for rho in (0.1, 0.37):
+            session = get_backend("osqp").session(**OPTS, rho=rho)
+            first, second, keep = _first_and_fewer_rows(seed=4)
+            for qp in (first, _shrunk(first, 0.5), second):
+                res = session.solve(qp)
+                out.append((np.asarray(res.solution), res.extras["dual"], res.iterations))
+        return out
+
+    lean = run()
+    monkeypatch.setattr(O, "_set_up", lambda solver, P, q, A, l, u, settings:
+                        solver.setup(P, q, A, l, u, **settings))
+    public = run()
+    for (x, y, it), (x2, y2, it2) in zip(lean, public):
+        assert it == it2
+        np.testing.assert_array_equal(x, x2)
+        np.testing.assert_array_equal(y, y2)
