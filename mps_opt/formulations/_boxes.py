@@ -18,6 +18,13 @@ from __future__ import annotations
 import numpy as np
 
 
+def dot2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """[...] dot products of 2-vectors a, b [..., 2] (broadcast): what ``(a * b).sum(-1)``
+    gives, bit for bit (a sum of two terms is one addition either way), without numpy's
+    reduction over a length-2 axis, which costs several times the arithmetic."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def box_axes(heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, v) [..., 2]: heading direction and its left normal."""
     c, s = np.cos(heading), np.sin(heading)
@@ -28,9 +35,10 @@ def half_extent(n: np.ndarray, heading: np.ndarray, length, width, disc=None) ->
     """[...] half extent of boxes along unit axes n [..., 2]; where ``disc`` is True the
     box is replaced by its circumscribed disc (extent = half diagonal along every axis,
     whatever the heading)."""
-    u, v = box_axes(heading)
-    ext = 0.5 * np.asarray(length) * np.abs((n * u).sum(-1)) + \
-        0.5 * np.asarray(width) * np.abs((n * v).sum(-1))
+    c, s = np.cos(heading), np.sin(heading)  # u = (c, s), v = (-s, c): box_axes
+    n0, n1 = n[..., 0], n[..., 1]
+    ext = 0.5 * np.asarray(length) * np.abs(n0 * c + n1 * s) + \
+        0.5 * np.asarray(width) * np.abs(n0 * -s + n1 * c)
     if disc is None:
         return ext
     return np.where(disc, 0.5 * np.hypot(length, width), ext)
@@ -49,7 +57,7 @@ def separation(ci, cj, hi, hj, li, wi, lj, wj, disc_i=None, disc_j=None):
         nd = np.hypot(d[..., 0], d[..., 1])[..., None]
         cand.append(np.where(nd > 1e-9, d / np.maximum(nd, 1e-12), ui))
     axes = np.stack(cand, -2)  # [..., A, 2]
-    proj = (axes * d[..., None, :]).sum(-1)  # [..., A]
+    proj = dot2(axes, d[..., None, :])  # [..., A]
     di = None if disc_i is None else np.asarray(disc_i)[..., None]
     dj = None if disc_j is None else np.asarray(disc_j)[..., None]
     ext = (half_extent(axes, np.asarray(hi)[..., None], np.asarray(li)[..., None],
@@ -80,7 +88,7 @@ def overlapping_pairs(xy, heading, length, width, present=None, margin: float = 
         return e, e, e, np.zeros(0)
     diag = 0.5 * np.hypot(length, width)
     d = xy[iu] - xy[ju]  # [P, F, 2]
-    near = (d ** 2).sum(-1) < ((diag[iu] + diag[ju] + margin) ** 2)[:, None]
+    near = dot2(d, d) < ((diag[iu] + diag[ju] + margin) ** 2)[:, None]
     p, t = np.nonzero(near)
     i, j = iu[p], ju[p]
     sep, _ = separation(xy[i, t], xy[j, t], heading[i, t], heading[j, t], length[i],

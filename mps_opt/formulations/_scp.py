@@ -53,7 +53,7 @@ import scipy.sparse as sp
 from pydantic import Field
 
 from mps_opt.kinematics import heading_from_velocity
-from mps_opt.formulations._boxes import half_extent, separation
+from mps_opt.formulations._boxes import dot2, half_extent, separation
 from mps_opt.formulations.base import _Strict
 from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
 from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
@@ -170,7 +170,7 @@ def _pairs(X, H, scene: CandidateScene, reach: float):
     cand = gap < diag[iu] + diag[ju] + reach
     iu, ju = iu[cand], ju[cand]
     d = xy[iu] - xy[ju]
-    near = (d ** 2).sum(-1) < ((diag[iu] + diag[ju] + reach) ** 2)[:, None]
+    near = dot2(d, d) < ((diag[iu] + diag[ju] + reach) ** 2)[:, None]
     p, t = np.nonzero(near)
     i, j = iu[p], ju[p]
     D = scene.disc
@@ -214,7 +214,7 @@ def _road(X, H, scene: CandidateScene):
     normal, point, on = scene.road
     i, t = np.nonzero(on)
     nn, cc = normal[i, t], point[i, t]
-    box = ((X[i, t, :2] - cc) * nn).sum(-1) - half_extent(
+    box = dot2(X[i, t, :2] - cc, nn) - half_extent(
         nn, H[i, t], scene.length[i], scene.width[i], None if scene.disc is None
         else scene.disc[i, t])
     return i, t, nn, cc, box
@@ -376,8 +376,8 @@ def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSet
     loc = X[agents].copy()
     loc[..., :2] -= p0[agents][:, None]
     pos = loc[..., :2].reshape(-1)
-    l = np.concatenate([pext - (paxis * (p0[pi] - p0[pj])).sum(-1),  # pext: h_i + h_j + need
-                        (rn * (rc - p0[ri])).sum(-1) + rh + scene.road_need[ri],
+    l = np.concatenate([pext - dot2(paxis, p0[pi] - p0[pj]),  # pext: h_i + h_j + need
+                        dot2(rn, rc - p0[ri]) + rh + scene.road_need[ri],
                         np.zeros(ns), pos - radius])
     u = np.concatenate([np.full(2 * ns, np.inf), pos + radius])
     x0 = np.concatenate([loc.reshape(-1), np.zeros(ns)])
@@ -552,9 +552,9 @@ def _settled(X, scene, pairs, road, pl, rl, ncomp: int, q_smooth, weights, tol: 
     ri, rt, rn, rc, rh = road
     p = X[..., :2]
     viol = np.zeros(ncomp, bool)
-    bad = (paxis * (p[pi, pt] - p[pj, pt])).sum(-1) < pext
+    bad = dot2(paxis, p[pi, pt] - p[pj, pt]) < pext
     viol[pl[bad]] = True
-    bad = (rn * (p[ri, rt] - rc)).sum(-1) < rh + scene.road_need[ri]
+    bad = dot2(rn, p[ri, rt] - rc) < rh + scene.road_need[ri]
     viol[rl[bad]] = True
     F = X.shape[1]
     P1 = _smoothing_matrices(F, weights)[0]
