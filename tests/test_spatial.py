@@ -44,6 +44,28 @@ def test_compiled_half_planes_equal_the_array_code_on_a_real_map():
         np.testing.assert_array_equal(a, b)
 
 
+def test_bounded_exact_half_planes_equal_the_unbounded_within_the_bound():
+    # scp asks only for the points within the grid's radius of their edge: with
+    # max_distance the k-d tree search is bounded, and every such point comes back bit
+    # for bit as without the bound (points just past it too: the bound has slack)
+    sc = real()
+    grid = road_edge_grid(sc.road_map, 1.0, 5.0)
+    rng = np.random.default_rng(4)
+    mid = 0.5 * (grid.start + grid.end)
+    pts = mid[rng.integers(0, len(mid), 20000)] + rng.normal(0, 8.0, (20000, 2))
+    pts = pts.reshape(100, 200, 2)
+    full = grid.exact_half_planes(pts)
+    assert full[3].all()  # at any distance
+    for bound in (0.5, 5.0):
+        part = grid.exact_half_planes(pts, max_distance=bound)
+        within = np.abs(full[2]) <= bound
+        assert 1000 < within.sum() < within.size
+        assert part[3][within].all() and not part[3].all()  # far points not looked up
+        for a, b in zip(full, part):
+            assert a.shape == b.shape
+            np.testing.assert_array_equal(a[within], b[within])
+
+
 def test_sparse_and_dense_row_maps_agree():
     rng = np.random.default_rng(0)
     pts = rng.uniform(0, 60, (300, 2))

@@ -200,7 +200,8 @@ def road_half_planes(X, scene: CandidateScene):
     if scene.grid is None or not scene.road_kept.any():
         return normal, point, on
     idx = np.flatnonzero(scene.road_kept & scene.present)
-    n, c, clear, found = scene.grid.exact_half_planes(X[idx, :, :2] + scene.origin)
+    n, c, clear, found = scene.grid.exact_half_planes(X[idx, :, :2] + scene.origin,
+                                                      max_distance=scene.grid.radius)
     normal[idx], point[idx] = n, c - scene.origin
     on[idx] = found & (np.abs(clear) <= scene.grid.radius)
     return normal, point, on

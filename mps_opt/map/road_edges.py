@@ -360,13 +360,20 @@ class RoadEdgeGrid:
         row = self.occupied.rows(g.reshape(-1, 2)).reshape(points.shape[:-1])
         return np.where(row >= 0, self.nearest[np.maximum(row, 0)], -1)
 
-    def exact_half_planes(self, points: np.ndarray):
+    def exact_half_planes(self, points: np.ndarray, max_distance: float | None = None):
         """Like :meth:`half_planes` but with the exact nearest segment at any distance (a
         k-d tree over points every 0.1 m along the segments) and the signed *distance*
         to it: the normal is the unit vector from the closest point towards the road
         side, so the clearance is continuous in the point (used where a merit must be
         continuous: a radius cut-off would make a far off-road point jump from no
-        violation to a large one as it approaches the edge)."""
+        violation to a large one as it approaches the edge).
+
+        ``max_distance``: a caller that uses only the points within it of their edge
+        (|clearance| <= max_distance) may say so; the k-d tree search is then bounded
+        (it prunes more), farther points may come back not found, and every point
+        within it comes back as without the bound. (A point at distance d from its
+        nearest segment has a sample within sqrt(d^2 + 0.05^2) < d + 0.1: the search
+        bound is max_distance + 0.1.)"""
         shape = points.shape[:-1]
         flat = points.reshape(-1, 2)
         normal = np.zeros_like(flat)
@@ -375,7 +382,8 @@ class RoadEdgeGrid:
         found = np.zeros(flat.shape[0], bool)
         if self.num_segments and len(flat):
             tree, seg_of = _dense_tree(self)
-            dist, idx = tree.query(flat)
+            dist, idx = tree.query(flat) if max_distance is None else tree.query(
+                flat, distance_upper_bound=float(max_distance) + _DENSE_STEP)
             ok = np.isfinite(dist)
             i = np.flatnonzero(ok)
             sgi = seg_of[idx[ok]]
@@ -469,13 +477,16 @@ def _half_plane_pass(pts, dense, origin, inv_cell, Gx, Gy, nearest, start, d, nr
         found[i] = True
 
 
+_DENSE_STEP = 0.1  # m between the samples of exact_half_planes' k-d tree (at most)
+
+
 def _dense_tree(grid: RoadEdgeGrid):
     """(cKDTree, segment index per point) of points every 0.1 m along the segments
     (cached on the grid)."""
     def build():
-        pts, seg_id = segment_samples(grid.start, grid.end, 0.1)
+        pts, seg_id = segment_samples(grid.start, grid.end, _DENSE_STEP)
         return cKDTree(pts), seg_id
-    return _on(grid, ("dense", 0.1), build)
+    return _on(grid, ("dense", _DENSE_STEP), build)
 
 
 def road_edge_grid(road_map, cell: float = 1.0, radius: float = 5.0) -> RoadEdgeGrid:
