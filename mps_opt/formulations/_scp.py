@@ -325,8 +325,10 @@ def smoothing_linear_terms(scene: CandidateScene, weights: SmoothingWeights) -> 
 def _csc(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape) -> sp.csc_matrix:
     """The CSC matrix of distinct (row, col) entries, sorted within columns, explicit
     zeros kept: what ``sp.csc_matrix((vals, (rows, cols)))`` gives, without its COO
-    round trip (which cost more than many of the QP solves)."""
-    order = np.lexsort((rows, cols))
+    round trip (which cost more than many of the QP solves). One argsort of the entries'
+    column-major positions (distinct, so the order is that of ``np.lexsort((rows,
+    cols))``) takes half the time of the lexsort."""
+    order = np.argsort(cols.astype(np.int64) * shape[0] + rows)
     indptr = np.zeros(shape[1] + 1, np.int32)
     np.cumsum(np.bincount(cols, minlength=shape[1]), out=indptr[1:])
     A = sp.csc_matrix((vals[order], rows[order].astype(np.int32), indptr), shape=shape)
