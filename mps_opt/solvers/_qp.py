@@ -12,6 +12,7 @@ with its per-item entries apart, and P as a band.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
@@ -80,14 +81,17 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
     iters = np.zeros(B, int)
     todo = np.flatnonzero(valid & finite)
     duals: list = []  # [B, m] multipliers, where the backend reports them (ItemSolver)
+    lock = threading.Lock()  # chunks may run on threads: one array for all of them
 
     def run_chunk(idx: np.ndarray) -> None:
         if len(idx) == 0:
             return
         solver = make_solver()
         with_duals = getattr(solver, "duals", False)
-        if with_duals and not duals:
-            duals.append(np.zeros((B, qp.num_constraints)))
+        if with_duals:
+            with lock:
+                if not duals:
+                    duals.append(np.zeros((B, qp.num_constraints)))
         prev = None
         for b in idx:
             x0 = qp.item("initial", b) if qp.initial is not None else prev

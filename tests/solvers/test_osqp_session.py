@@ -198,3 +198,13 @@ def test_the_lean_set_up_is_osqps_set_up(monkeypatch):
         assert it == it2
         np.testing.assert_array_equal(x, x2)
         np.testing.assert_array_equal(y, y2)
+
+
+def test_a_batch_on_threads_reports_every_items_duals():
+    # chunks of a batch run on threads: each item's multipliers land in the one array
+    qp = _qp()
+    qs = np.stack([qp.q * (1 + 0.1 * k) for k in range(6)])
+    batch = get_backend("osqp").solve(dataclasses.replace(qp, q=qs), **OPTS, threads=3)
+    for k in range(6):
+        one = _fresh(dataclasses.replace(qp, q=qs[k]))
+        np.testing.assert_allclose(batch.extras["dual"][k], one.extras["dual"], atol=1e-5)
