@@ -504,13 +504,18 @@ class _Solvers:
         self._keys = np.zeros(0, np.int64)  # sorted row keys with a known multiplier
         self._duals = np.zeros(0)
 
+    def _find(self, keys: np.ndarray):
+        """(position in the sorted known keys, whether it holds that key) of each key;
+        the known keys must not be empty."""
+        at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        return at, self._keys[at] == keys
+
     def initial_dual(self, keys: np.ndarray) -> np.ndarray | None:
         """[m] the last multipliers of rows ``keys`` (0 for rows not seen), None when
         none was seen."""
         if not len(self._keys) or not len(keys):
             return None
-        at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
-        hit = self._keys[at] == keys
+        at, hit = self._find(keys)
         return np.where(hit, self._duals[at], 0.0) if hit.any() else None
 
     def remember(self, keys: np.ndarray, dual) -> None:
@@ -519,8 +524,7 @@ class _Solvers:
             return
         dual = np.asarray(dual, dtype=np.float64).reshape(-1)
         if len(self._keys):
-            at = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
-            old = self._keys[at] == keys
+            at, old = self._find(keys)
             self._duals[at[old]] = dual[old]
             keys, dual = keys[~old], dual[~old]
             if not len(keys):
@@ -618,11 +622,12 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             remap = np.full(len(keep), -1)
             remap[ids] = np.arange(len(ids))
             pl, rl = remap[pl], remap[rl]
-        keys = [_row_keys(len(X), F, agents, pairs, road, pl == c, rl == c)
-                for c, agents in enumerate(comps)]
-        qps = [_component_qp(X, scene, weights, s, radius, agents, pl == c, rl == c, pairs,
-                             road, s.slack_quadratic, q_smooth, solvers.initial_dual(k))
-               for (c, agents), k in zip(enumerate(comps), keys)]
+        rows_of = [(pl == c, rl == c) for c in range(len(comps))]  # each one's pair, road rows
+        keys = [_row_keys(len(X), F, agents, pairs, road, pm, rm)
+                for agents, (pm, rm) in zip(comps, rows_of)]
+        qps = [_component_qp(X, scene, weights, s, radius, agents, pm, rm, pairs, road,
+                             s.slack_quadratic, q_smooth, solvers.initial_dual(k))
+               for agents, (pm, rm), k in zip(comps, rows_of, keys)]
         # the components are independent QPs: solved concurrently (the backends release
         # the GIL), read in order with the same stop-at-the-first-failure rule
         results = _solve_all(solvers.round(comps), qps, s.qp_threads)

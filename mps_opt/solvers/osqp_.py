@@ -239,12 +239,12 @@ class OsqpSession:
         reuse = item is not None and item.same_pattern(qp)
         if reuse:
             item.retarget(qp)
-        elif item is not None and item.rho() is not None:
-            # a new pattern (rows came or went): start from the rho that the previous
-            # QP's solve adapted to, not from the configured one
-            item = _OsqpItemSolver(qp, self.config.with_options({"rho": item.rho()}))
         else:
-            item = _OsqpItemSolver(qp, self.config)
+            # a new pattern (rows came or went): start from the rho that the previous
+            # QP's solve adapted to, where there was one, not from the configured one
+            rho = None if item is None else item.rho()
+            item = _OsqpItemSolver(qp, self.config if rho is None
+                                   else self.config.with_options({"rho": rho}))
         res = solve_qp_batched(qp, lambda: item, 1, self.name)
         self._item = item if res.status.ok else None
         self.reused += int(reuse)
