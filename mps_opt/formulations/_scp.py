@@ -34,7 +34,11 @@ that stationarity residual, so X is its answer within it (with 1e-3, 1,756 of th
 scene). The step is accepted when the true merit decreases by at least ``accept_ratio``
 of the predicted decrease; the radius grows on good steps and shrinks on poor or
 rejected ones. Stops when the predicted decrease is below tolerance (status OPTIMAL),
-at ``max_iterations`` QPs (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
+or, before the QPs are built, when a weak-duality bound on it (``decrease_bound``, with
+the multipliers the rows last had) is: the QPs of a round's last iteration only confirm
+the stop, and the bound certifies it without them (with ``stop_bound``; on the bundled
+scene 111 of 146 such iterations at K = 8; such an iteration counts as one); at
+``max_iterations`` iterations (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
 CPU, not wall, time: see ``limit_clock``). The result
 is the last accepted iterate, so the merit never increases; a candidate whose QPs all
 failed keeps the smoothed (two_step) states and reports the backend's status.
@@ -69,7 +73,7 @@ class SCPSettings(_Strict):
     trust_radius: float = Field(2.0, gt=0)  # m, initial
     trust_min: float = Field(0.02, gt=0)
     trust_max: float = Field(3.0, gt=0)
-    max_iterations: int = Field(15, ge=1)  # QPs per candidate
+    max_iterations: int = Field(15, ge=1)  # SCP iterations (linearizations) per candidate
     # CPU s per candidate (limit_clock): a guard; max_iterations ends the candidates
     time_limit: float = Field(60.0, gt=0)
     accept_ratio: float = Field(0.1, gt=0, lt=1)
@@ -86,6 +90,9 @@ class SCPSettings(_Strict):
     # gradient is at most this (inf-norm) is at its QP's optimum already: no QP (0: every
     # component is solved)
     settled_gradient: float = Field(1e-3, ge=0)
+    # stop a round without its last QPs where a dual bound on their predicted decrease
+    # (decrease_bound) is below the tolerance: the same stop, certified without solving
+    stop_bound: bool = True
 
 
 @dataclass(frozen=True)
@@ -119,7 +126,7 @@ class CandidateScene:
 class SCPOutcome:
     states: np.ndarray  # [N, F, 4]
     status: SolveStatus
-    iterations: int  # QPs solved
+    iterations: int  # SCP iterations: linearizations solved by QPs, or certified (below)
     accepted: int
     merit_start: float
     merit: float
@@ -127,6 +134,7 @@ class SCPOutcome:
     violation: float
     seconds: float
     reused: int = 0  # QPs solved by updating the previous round's solver (no new set-up)
+    certified: int = 0  # iterations that stopped by the decrease bound, without QPs
 
 
 def _headings(X, scene, min_speed):
@@ -390,6 +398,18 @@ def _component_qp(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSet
     return QuadraticProgram(P=P, q=q, A=A, l=l, u=u, initial=x0, initial_dual=initial_dual)
 
 
+def _key(N: int, F: int, kind, i, j, t, axis):
+    """The integer naming a QP row (kind, i, j, t, axis); see :func:`_row_keys`."""
+    return (((kind * N + i) * N + j) * F + t) * 2 + axis
+
+
+def _constraint_keys(N: int, F: int, pairs, road) -> tuple[np.ndarray, np.ndarray]:
+    """(pair row keys [P], road row keys [R]) of all of ``pairs`` and ``road``, as
+    :func:`_row_keys` names them (kinds 0 and 1)."""
+    return (_key(N, F, 0, pairs[0], pairs[1], pairs[2], 0).astype(np.int64),
+            _key(N, F, 1, road[0], 0, road[1], 0).astype(np.int64))
+
+
 def _row_keys(N: int, F: int, agents: np.ndarray, pairs, road, pm, rm) -> np.ndarray:
     """[m] an integer per row of :func:`_component_qp`'s QP that names what the row
     constrains, the same in every QP of the candidate: (kind, i, j, t, axis) with kind 0 a
@@ -398,16 +418,12 @@ def _row_keys(N: int, F: int, agents: np.ndarray, pairs, road, pm, rm) -> np.nda
     same constraint at a new linearization point."""
     pi, pj, pt = pairs[0][pm], pairs[1][pm], pairs[2][pm]
     ri, rt = road[0][rm], road[1][rm]
-
-    def key(kind, i, j, t, axis):
-        return (((kind * N + i) * N + j) * F + t) * 2 + axis
-
     z = np.zeros(len(ri), np.int64)
     steps = np.tile(np.repeat(np.arange(F), 2), len(agents))  # trust rows: agent, step, axis
     return np.concatenate([
-        key(0, pi, pj, pt, 0), key(1, ri, z, rt, 0), key(2, pi, pj, pt, 0),
-        key(3, ri, z, rt, 0),
-        key(4, np.repeat(agents, 2 * F), 0, steps, np.tile([0, 1], len(agents) * F))]
+        _key(N, F, 0, pi, pj, pt, 0), _key(N, F, 1, ri, z, rt, 0), _key(N, F, 2, pi, pj, pt, 0),
+        _key(N, F, 3, ri, z, rt, 0),
+        _key(N, F, 4, np.repeat(agents, 2 * F), 0, steps, np.tile([0, 1], len(agents) * F))]
     ).astype(np.int64)
 
 
@@ -419,7 +435,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     velocity direction jumps for slow agents and would make the merit discontinuous);
     after a round they are refreshed from the new velocities and, if that exposes new
     violations, another round runs (``heading_rounds`` at most), within one budget of
-    ``max_iterations`` QPs and ``time_limit`` seconds. No further round runs when the
+    ``max_iterations`` iterations and ``time_limit`` seconds. No further round runs when the
     refresh raises the merit by less than the stopping tolerance of a converged round.
     """
     t_start = time.perf_counter()
@@ -428,7 +444,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     c_start = clock()
     X = np.array(X0, dtype=np.float64)
     fixed = scene.heading is not None
-    iters = accepted = reused = 0
+    iters = accepted = reused = certified = 0
     status = SolveStatus.OPTIMAL
     f0 = v0 = None
     f_last = None  # the merit the last round ended at (with that round's headings)
@@ -448,13 +464,14 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             # the refreshed headings raise the merit by less than that tolerance: another
             # round mostly solves one QP only to stop again
             break
-        X, status, it, acc, f, v, re = _rounds(X, sc, weights, s, solvers,
+        X, status, it, acc, f, v, re, ce = _rounds(X, sc, weights, s, solvers,
                                                s.max_iterations - iters,
                                                s.time_limit - (clock() - c_start))
         f_last = f
         iters += it
         accepted += acc
         reused += re
+        certified += ce
         if acc == 0 or iters >= s.max_iterations or status == SolveStatus.TIME_LIMIT:
             break
     if not fixed:  # report the merit with the headings the result will be given
@@ -465,7 +482,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     if accepted == 0 and not status.ok:
         X = np.array(X0, dtype=np.float64)  # the two_step result
     return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start,
-                      reused)
+                      reused, certified)
 
 
 def limit_clock(qp_threads: int):
@@ -547,14 +564,25 @@ class _Solvers:
         return [keep[a.tobytes()].solve for a in comps]
 
 
-def _settled(X, scene, pairs, road, pl, rl, ncomp: int, q_smooth, weights, tol: float):
+def _smoothing_gradient(X, scene, q_smooth, weights) -> np.ndarray:
+    """[N, 4F] gradient ``P1 z + q`` of each agent's smoothing energy at X (z: X with
+    positions local to the current ones, the QP variables' layout)."""
+    F = X.shape[1]
+    P1 = _smoothing_matrices(F, weights)[0]
+    z = X.copy()
+    z[..., :2] -= scene.current[:, None, :2]
+    return (P1 @ z.reshape(len(z), -1).T).T + q_smooth
+
+
+def _settled(X, scene, pairs, road, pl, rl, ncomp: int, grad, tol: float):
     """[C] components already at their QP's optimum: no row violated at X (a pair row's
     ``axis . (c_i - c_j) >= h_i + h_j + need``, a road row's box clearance >= need) and
-    every agent's smoothing gradient ``P1 z + q`` at X within ``tol`` (inf-norm). Then X
-    with zero slacks is feasible and meets the QP's KKT conditions (multipliers zero on
-    its rows and the trust box, ``penalty`` on the slack bounds) up to a stationarity
-    residual of ``tol``: the QP's optimum could lower its objective only by what that
-    residual allows (on a real scene at 1e-3: by 5.6e-7 at most, tests)."""
+    every agent's smoothing gradient ``grad`` [N, 4F] (:func:`_smoothing_gradient`) at X
+    within ``tol`` (inf-norm). Then X with zero slacks is feasible and meets the QP's KKT
+    conditions (multipliers zero on its rows and the trust box, ``penalty`` on the slack
+    bounds) up to a stationarity residual of ``tol``: the QP's optimum could lower its
+    objective only by what that residual allows (on a real scene at 1e-3: by 5.6e-7 at
+    most, tests)."""
     pi, pj, pt, paxis, pext = pairs
     ri, rt, rn, rc, rh = road
     p = X[..., :2]
@@ -563,16 +591,71 @@ def _settled(X, scene, pairs, road, pl, rl, ncomp: int, q_smooth, weights, tol: 
     viol[pl[bad]] = True
     bad = dot2(rn, p[ri, rt] - rc) < rh + scene.road_need[ri]
     viol[rl[bad]] = True
-    F = X.shape[1]
-    P1 = _smoothing_matrices(F, weights)[0]
-    z = X.copy()
-    z[..., :2] -= scene.current[:, None, :2]
-    grad = np.abs((P1 @ z.reshape(len(z), -1).T).T + q_smooth).max(1)  # [N]
+    g = np.abs(grad).max(1)  # [N]
     worst = np.zeros(ncomp)
-    np.maximum.at(worst, pl, grad[pi])
-    np.maximum.at(worst, pl, grad[pj])
-    np.maximum.at(worst, rl, grad[ri])
+    np.maximum.at(worst, pl, g[pi])
+    np.maximum.at(worst, pl, g[pj])
+    np.maximum.at(worst, rl, g[ri])
     return ~viol & (worst <= tol)
+
+
+@functools.lru_cache(maxsize=8)
+def _smoothing_inverse(F: int, weights: SmoothingWeights) -> np.ndarray:
+    """P1^-1 [4F, 4F] (dense) of the smoothing Hessian, once per horizon and weights
+    (positive definite: smallest eigenvalue 0.021 at F = 80 with the paper's weights)."""
+    return np.linalg.inv(_smoothing_matrices(F, weights)[0].toarray())
+
+
+def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, grad, y_pair, y_road,
+                   f: float, excluded: float, weights: SmoothingWeights,
+                   s: SCPSettings) -> float:
+    """An upper bound on the predicted decrease that the QPs at X of the components
+    still to solve (pair rows with ``pl >= 0``, road rows with ``rl >= 0``; the others
+    keep their states) can give, whatever their (approximate) solutions.
+
+    Weak duality of each component's L1 model (the exact penalty that the predicted
+    decrease uses), relaxed to no trust box: for multipliers y in [0, penalty] of its
+    rows, every x has
+        E(x) + penalty * sum max(0, l - a'x) >= E(X) + y'v - 1/2 r'P^-1 r
+    with v = l - a'X the rows' violations at X, r = grad E(X) - A'y and P the smoothing
+    Hessian of each agent (E's is exactly quadratic). So the predicted decrease
+    ``f - model`` is at most
+        (f - model at X) + sum_rows (penalty max(0, v) - y v) + 1/2 sum_agents r'P^-1 r,
+    the first term zero up to rounding (the rows are exact at their linearization
+    point). grad [N, 4F]: :func:`_smoothing_gradient` at X; y_pair [P], y_road [R]: any
+    multipliers in [0, penalty] (the bound is tightest at the QP's own, and the last QP's
+    are close to them after a small step); f: the merit at X; excluded: the road
+    violation left out of the rows (:func:`_rows`)."""
+    pi, pj, pt, paxis, pext = pairs
+    ri, rt, rn, rc, rh = road
+    p = X[..., :2]
+    vp = pext - dot2(paxis, p[pi, pt] - p[pj, pt])
+    vr = rh + scene.road_need[ri] - dot2(rn, p[ri, rt] - rc)
+    at_x = _smooth_energy(X, scene, weights) + s.penalty * (
+        np.maximum(vp, 0.0).sum() + np.maximum(vr, 0.0).sum() + excluded)
+    sp_, sr = pl >= 0, rl >= 0
+    yp, yr = np.where(sp_, y_pair, 0.0), np.where(sr, y_road, 0.0)
+    rows = float(((s.penalty * np.maximum(vp, 0.0) - yp * vp)[sp_]).sum()
+                 + ((s.penalty * np.maximum(vr, 0.0) - yr * vr)[sr]).sum())
+    N, F = X.shape[:2]
+    agents = np.zeros(N, bool)
+    agents[pi[sp_]] = agents[pj[sp_]] = agents[ri[sr]] = True
+    r = grad.reshape(N, F, 4).copy()
+    np.add.at(r, (pi, pt, slice(0, 2)), -yp[:, None] * paxis)
+    np.add.at(r, (pj, pt, slice(0, 2)), yp[:, None] * paxis)
+    np.add.at(r, (ri, rt, slice(0, 2)), -yr[:, None] * rn)
+    r = r[agents].reshape(-1, 4 * F)
+    quad = 0.5 * float(np.einsum("ai,ai->", r @ _smoothing_inverse(F, weights), r))
+    return float(f - at_x) + rows + quad
+
+
+def predicted_decrease(f: float, new, slack_sum: float, excluded: float,
+                       scene: CandidateScene, weights: SmoothingWeights,
+                       s: SCPSettings) -> float:
+    """f minus the convex model's value at the QPs' answer ``new`` [N, F, 4]: its
+    smoothing energy plus the penalty on the linearized violations there (``slack_sum``,
+    recomputed from the states) and on the road violation left out of the rows."""
+    return f - (_smooth_energy(new, scene, weights) + s.penalty * (slack_sum + excluded))
 
 
 def _solve_all(solvers: list, qps, threads: int):
@@ -586,7 +669,8 @@ def _solve_all(solvers: list, qps, threads: int):
 def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations: int,
             time_limit: float):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
-    QPs, accepted steps, merit, violation, QPs solved by an updated solver).
+    iterations, accepted steps, merit, violation, QPs solved by an updated solver,
+    iterations stopped by :func:`decrease_bound`).
     time_limit: CPU seconds on ``limit_clock``."""
     clock = limit_clock(s.qp_threads)
     c_start = clock()
@@ -594,7 +678,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
     q_smooth = smoothing_linear_terms(scene, weights)
     f, v = merit(X, scene, weights, s)
     radius = s.trust_radius
-    iters = accepted = failures = reused = 0
+    iters = accepted = failures = reused = certified = 0
     status = SolveStatus.OPTIMAL
     while True:
         if iters >= max_iterations:
@@ -611,8 +695,9 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         slack_sum = 0.0
         failed = None
         pl, rl = label[pairs[0]], label[road[0]]
+        grad = _smoothing_gradient(X, scene, q_smooth, weights)
         if s.settled_gradient > 0:
-            keep = ~_settled(X, scene, pairs, road, pl, rl, len(comps), q_smooth, weights,
+            keep = ~_settled(X, scene, pairs, road, pl, rl, len(comps), grad,
                              s.settled_gradient)
             ids = np.flatnonzero(keep)
             comps = [comps[c] for c in ids]
@@ -622,6 +707,19 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             remap = np.full(len(keep), -1)
             remap[ids] = np.arange(len(ids))
             pl, rl = remap[pl], remap[rl]
+        if s.stop_bound:
+            # the QPs' predicted decrease cannot reach the stopping tolerance: stop as
+            # they would (a round's last QPs only confirmed the stop; their answers were
+            # not used), without solving them
+            kp, kr = _constraint_keys(len(X), F, pairs, road)
+            y = solvers.initial_dual(np.concatenate([kp, kr]))
+            y = np.zeros(len(kp) + len(kr)) if y is None else np.clip(-y, 0.0, s.penalty)
+            if decrease_bound(X, scene, pairs, road, pl, rl, grad, y[:len(kp)], y[len(kp):],
+                              f, excluded, weights, s) <= s.tolerance * (1.0 + abs(f)):
+                iters += 1
+                certified += 1
+                status = SolveStatus.OPTIMAL
+                break
         rows_of = [(pl == c, rl == c) for c in range(len(comps))]  # each one's pair, road rows
         keys = [_row_keys(len(X), F, agents, pairs, road, pm, rm)
                 for agents, (pm, rm) in zip(comps, rows_of)]
@@ -661,8 +759,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             continue
         failures = 0
         active = np.concatenate(comps)
-        model = _smooth_energy(new, scene, weights) + s.penalty * (slack_sum + excluded)
-        predicted = f - model
+        predicted = predicted_decrease(f, new, slack_sum, excluded, scene, weights, s)
         if predicted <= s.tolerance * (1.0 + abs(f)):
             status = SolveStatus.OPTIMAL
             break
@@ -681,4 +778,4 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         if radius < s.trust_min:
             status = SolveStatus.OPTIMAL_INACCURATE
             break
-    return X, status, iters, accepted, f, v, reused
+    return X, status, iters, accepted, f, v, reused, certified

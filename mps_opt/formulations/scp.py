@@ -89,6 +89,7 @@ class SCP:
                     "violation_start": out.violation_start, "violation": out.violation,
                     "seconds": out.seconds, "status": out.status.value,
                     "reused": out.reused,
+                    "certified": out.certified,
                     "fallback": out.accepted == 0 and not out.status.ok}
             return out.states, out.status, out.iterations, info
 

@@ -477,8 +477,8 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
     rounds = []
     settled = S._settled
 
-    def record(X, scene, pairs, road, pl, rl, ncomp, q_smooth, weights, tol):
-        flags = settled(X, scene, pairs, road, pl, rl, ncomp, q_smooth, weights, tol)
+    def record(X, scene, pairs, road, pl, rl, ncomp, grad, tol):
+        flags = settled(X, scene, pairs, road, pl, rl, ncomp, grad, tol)
         rounds.append((X.copy(), flags, []))
         return np.zeros_like(flags)  # solve every component
 
@@ -491,8 +491,9 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
 
     monkeypatch.setattr(S, "_settled", record)
     monkeypatch.setattr(S, "_component_qp", keep_qp)
-    build_formulation(SCPConfig(temperature=0.0, settled_gradient=1e-3)).refine(
-        hist, props, np.random.default_rng(0))
+    # every iteration builds its QPs (no stop certified by the decrease bound before them)
+    build_formulation(SCPConfig(temperature=0.0, settled_gradient=1e-3,
+                                stop_bound=False)).refine(hist, props, np.random.default_rng(0))
     clarabel = get_backend("clarabel")
     checked = 0
     for X, flags, qps in rounds:
@@ -580,3 +581,66 @@ def test_scp_dual_memory_keeps_the_last_multiplier_of_each_row():
     np.testing.assert_array_equal(mem.initial_dual(np.array([2, 7, 9, 100])),
                                   [-2.0, -3.0, -4.0, 0.0])
     assert mem.initial_dual(np.array([0, 4, 100])) is None  # none of these seen
+
+
+def test_decrease_bound_is_never_below_the_predicted_decrease(monkeypatch):
+    # the dual bound certifies a round's stop without its QPs: it must hold for whatever
+    # the QPs answer, and be tight enough to fire where they would stop
+    import mps_opt.formulations._scp as S
+
+    hist, props = _real_scene_inputs(rollouts=2, candidates=6)
+    seen = []
+    bound, predicted = S.decrease_bound, S.predicted_decrease
+
+    def spy_bound(*a):
+        f, s = a[9], a[12]
+        seen.append({"bound": bound(*a), "tol": s.tolerance * (1.0 + abs(f))})
+        return np.inf  # never stop by the bound: solve the QPs and see what they predict
+
+    def spy_predicted(*a):
+        seen[-1]["predicted"] = predicted(*a)
+        return seen[-1]["predicted"]
+
+    monkeypatch.setattr(S, "decrease_bound", spy_bound)
+    monkeypatch.setattr(S, "predicted_decrease", spy_predicted)
+    build_formulation(SCPConfig(temperature=0.0, refine_top=6, candidate_workers=1)).refine(
+        hist, props, np.random.default_rng(0))
+    both = [e for e in seen if "predicted" in e]
+    assert len(both) >= 100  # 130 iterations, 33 of them stops, 21 certified (measured)
+    for e in both:  # rounding only: both differences of merits of the same size
+        assert e["bound"] >= e["predicted"] - 1e-9 * e["tol"]
+    stops = [e for e in both if e["predicted"] <= e["tol"]]
+    fired = [e for e in stops if e["bound"] <= e["tol"]]
+    assert len(stops) >= 20 and len(fired) >= len(stops) // 2
+    # never on an iteration whose QPs go on (that would change the answer)
+    assert all(e["predicted"] <= e["tol"] for e in both if e["bound"] <= e["tol"])
+
+
+def test_stop_bound_solves_fewer_qps_to_the_same_merit(monkeypatch):
+    # the stop is the same; the QPs it skips would have left their duals and sessions to
+    # later heading rounds, so those rounds' answers may move within the QP tolerance
+    import mps_opt.formulations._scp as S
+
+    hist, props = _real_scene_inputs(rollouts=2, candidates=6)
+    solve_all = S._solve_all
+    count = [0]
+
+    def counting(solvers, qps, threads):
+        count[0] += len(qps)
+        return solve_all(solvers, qps, threads)
+
+    monkeypatch.setattr(S, "_solve_all", counting)
+    out = {}
+    for on in (False, True):
+        count[0] = 0
+        res = build_formulation(SCPConfig(temperature=0.0, refine_top=6, candidate_workers=1,
+                                          stop_bound=on)).refine(
+            hist, props, np.random.default_rng(0))
+        out[on] = (count[0], res.info["candidates"])
+    (n0, a), (n1, b) = out[False], out[True]
+    assert n1 < n0
+    assert sum(c["certified"] for c in b) > 0 and sum(c["certified"] for c in a) == 0
+    for ca, cb in zip(a, b):
+        assert ca["status"] == cb["status"] and ca["iterations"] == cb["iterations"]
+        tol = SCPConfig().tolerance * (1.0 + abs(ca["merit"]))
+        assert abs(ca["merit"] - cb["merit"]) <= tol

@@ -18,7 +18,7 @@ penalty: 100.0         # merit per metre of violation per step
 trust_radius: 2.0      # m
 trust_min: 0.02
 trust_max: 3.0
-max_iterations: 15     # QPs per candidate
+max_iterations: 15     # SCP iterations per candidate (each solves its QPs or certifies the stop)
 heading_rounds: 3      # SCP rounds with box headings refreshed from the velocities
 time_limit: 60.0       # CPU s per candidate: a guard only, so that max_iterations (deterministic)
                        # ends the candidates. CPU seconds still vary by machine: at 10 CPU s
@@ -28,6 +28,8 @@ settled_gradient: 1.0e-3 # a component that violates none of its rows and whose 
                        # smoothing gradient (inf-norm) is at most this keeps its states
                        # without a QP: they meet its KKT conditions up to that
                        # gradient (0: solve every component)
+stop_bound: true       # stop a round where a dual bound shows its QPs could not go on (the same
+                       # stop, without solving them)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 candidate_workers: 2   # candidates refined at once, each whole by one worker (same answers
