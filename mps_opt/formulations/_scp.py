@@ -37,8 +37,11 @@ rejected ones. Stops when the predicted decrease is below tolerance (status OPTI
 or, before the QPs are built, when a weak-duality bound on it (``decrease_bound``, with
 the multipliers the rows last had) is: the QPs of a round's last iteration only confirm
 the stop, and the bound certifies it without them (with ``stop_bound``; on the bundled
-scene 111 of 146 such iterations at K = 8; such an iteration counts as one); at
-``max_iterations`` iterations (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
+scene 111 of 146 such iterations at K = 8; such an iteration counts as one). The same
+bound per component leaves out the components whose QPs can lower the model by least,
+while their bounds sum to at most ``skip_bound`` times the stopping tolerance: they keep
+their states (the components already converged; with 0.1, 61% fewer QPs on a real scene,
+tests). It also stops at ``max_iterations`` iterations (MAX_ITERATIONS) or ``time_limit`` CPU seconds (TIME_LIMIT;
 CPU, not wall, time: see ``limit_clock``). The result
 is the last accepted iterate, so the merit never increases; a candidate whose QPs all
 failed keeps the smoothed (two_step) states and reports the backend's status.
@@ -93,6 +96,10 @@ class SCPSettings(_Strict):
     # stop a round without its last QPs where a dual bound on their predicted decrease
     # (decrease_bound) is below the tolerance: the same stop, certified without solving
     stop_bound: bool = True
+    # components whose QPs could lower the model by little (decrease_bound, each alone)
+    # keep their states, smallest first, while those bounds sum to at most this fraction
+    # of the stopping tolerance (0: every unsettled component is solved)
+    skip_bound: float = Field(0.1, ge=0, lt=1)
 
 
 @dataclass(frozen=True)
@@ -135,6 +142,7 @@ class SCPOutcome:
     seconds: float
     reused: int = 0  # QPs solved by updating the previous round's solver (no new set-up)
     certified: int = 0  # iterations that stopped by the decrease bound, without QPs
+    skipped: int = 0  # component QPs left out by skip_bound
 
 
 def _headings(X, scene, min_speed):
@@ -444,7 +452,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     c_start = clock()
     X = np.array(X0, dtype=np.float64)
     fixed = scene.heading is not None
-    iters = accepted = reused = certified = 0
+    iters = accepted = reused = certified = skipped = 0
     status = SolveStatus.OPTIMAL
     f0 = v0 = None
     f_last = None  # the merit the last round ended at (with that round's headings)
@@ -464,7 +472,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             # the refreshed headings raise the merit by less than that tolerance: another
             # round mostly solves one QP only to stop again
             break
-        X, status, it, acc, f, v, re, ce = _rounds(X, sc, weights, s, solvers,
+        X, status, it, acc, f, v, re, ce, sk = _rounds(X, sc, weights, s, solvers,
                                                s.max_iterations - iters,
                                                s.time_limit - (clock() - c_start))
         f_last = f
@@ -472,6 +480,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
         accepted += acc
         reused += re
         certified += ce
+        skipped += sk
         if acc == 0 or iters >= s.max_iterations or status == SolveStatus.TIME_LIMIT:
             break
     if not fixed:  # report the merit with the headings the result will be given
@@ -482,7 +491,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     if accepted == 0 and not status.ok:
         X = np.array(X0, dtype=np.float64)  # the two_step result
     return SCPOutcome(X, status, iters, accepted, f0, f, v0, v, time.perf_counter() - t_start,
-                      reused, certified)
+                      reused, certified, skipped)
 
 
 def limit_clock(qp_threads: int):
@@ -502,9 +511,10 @@ class _Solvers:
     """The QP solvers of one candidate's rounds: where the backend offers sessions
     (``session(**options)``, e.g. OSQP: a solver object kept and updated while the QP's
     sparsity pattern stays), one session per component, keyed by its agents and kept
-    from one round to the next (a rejected step keeps the linearization point and only
-    shrinks the trust box; between accepted steps most components keep their agents and
-    rows); else ``backend.solve`` per QP. Looked up on the backend's class: a wrapper
+    for the candidate's whole refinement (a rejected step keeps the linearization point
+    and only shrinks the trust box; between accepted steps most components keep their
+    agents and rows; a component left out for some iterations comes back with its
+    pattern); else ``backend.solve`` per QP. Looked up on the backend's class: a wrapper
     that forwards attributes to an inner backend (``faulty``) must not be bypassed.
 
     Also the last multipliers of every row the candidate's QPs have had (by
@@ -551,17 +561,19 @@ class _Solvers:
         self._keys, self._duals = keys[order], dual[order]
 
     def round(self, comps: list[np.ndarray]) -> list:
-        """The solve function of each component of a round (sessions of the previous
-        round's components with the same agents carried over, the others dropped)."""
+        """The solve function of each component of a round: the session of the last
+        component with the same agents (kept while other rounds ran without it: a
+        component left out by ``skip_bound`` or settled for a while keeps its pattern),
+        else a new one."""
         if self._session is None:
             return [lambda qp: self.backend.solve(qp, **self.qp_options)] * len(comps)
-        keep = {}
+        out = []
         for agents in comps:
             key = agents.tobytes()
-            old = self._by_agents.get(key)
-            keep[key] = old if old is not None else self.backend.session(**self.qp_options)
-        self._by_agents = keep
-        return [keep[a.tobytes()].solve for a in comps]
+            if key not in self._by_agents:
+                self._by_agents[key] = self.backend.session(**self.qp_options)
+            out.append(self._by_agents[key].solve)
+        return out
 
 
 def _smoothing_gradient(X, scene, q_smooth, weights) -> np.ndarray:
@@ -600,32 +612,55 @@ def _settled(X, scene, pairs, road, pl, rl, ncomp: int, grad, tol: float):
 
 
 @functools.lru_cache(maxsize=8)
-def _smoothing_inverse(F: int, weights: SmoothingWeights) -> np.ndarray:
-    """P1^-1 [4F, 4F] (dense) of the smoothing Hessian, once per horizon and weights
-    (positive definite: smallest eigenvalue 0.021 at F = 80 with the paper's weights)."""
-    return np.linalg.inv(_smoothing_matrices(F, weights)[0].toarray())
+def _smoothing_cholesky(F: int, weights: SmoothingWeights) -> np.ndarray:
+    """The banded Cholesky factor (upper, LAPACK band storage) of the smoothing Hessian
+    P1 [4F, 4F], once per horizon and weights. P1 is positive definite (smallest
+    eigenvalue 0.021 at F = 80 with the paper's weights) with bandwidth 4. Solves with
+    it are banded LAPACK, not a dense product with P1's inverse: OpenBLAS runs a dense
+    product on a thread per core, and in the forked candidate workers (one per core)
+    those threads made scp's K = 16 run 2x slower."""
+    import scipy.linalg
+
+    P1 = _smoothing_matrices(F, weights)[0].tocoo()
+    bw = int(np.abs(P1.row - P1.col).max())
+    band = np.zeros((bw + 1, P1.shape[0]))
+    upper = P1.col >= P1.row
+    band[bw + P1.row[upper] - P1.col[upper], P1.col[upper]] = P1.data[upper]
+    return scipy.linalg.cholesky_banded(band)
 
 
-def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, grad, y_pair, y_road,
-                   f: float, excluded: float, weights: SmoothingWeights,
-                   s: SCPSettings) -> float:
-    """An upper bound on the predicted decrease that the QPs at X of the components
-    still to solve (pair rows with ``pl >= 0``, road rows with ``rl >= 0``; the others
-    keep their states) can give, whatever their (approximate) solutions.
+def _smoothing_solve(r: np.ndarray, F: int, weights: SmoothingWeights) -> np.ndarray:
+    """P1^-1 r for r [a, 4F] (each row one agent's vector)."""
+    import scipy.linalg
+
+    if not len(r):
+        return r.copy()
+    return scipy.linalg.cho_solve_banded((_smoothing_cholesky(F, weights), False), r.T,
+                                         check_finite=False).T
+
+
+def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, ncomp: int, grad,
+                   y_pair, y_road, f: float, excluded: float, weights: SmoothingWeights,
+                   s: SCPSettings) -> tuple[float, np.ndarray]:
+    """(total, per component [C]): upper bounds on the predicted decrease that the QPs at
+    X of the components still to solve (``ncomp`` of them: pair rows with ``pl >= 0``,
+    road rows with ``rl >= 0``; the others keep their states) can give, together and each
+    alone, whatever their (approximate) solutions.
 
     Weak duality of each component's L1 model (the exact penalty that the predicted
     decrease uses), relaxed to no trust box: for multipliers y in [0, penalty] of its
     rows, every x has
         E(x) + penalty * sum max(0, l - a'x) >= E(X) + y'v - 1/2 r'P^-1 r
     with v = l - a'X the rows' violations at X, r = grad E(X) - A'y and P the smoothing
-    Hessian of each agent (E's is exactly quadratic). So the predicted decrease
-    ``f - model`` is at most
-        (f - model at X) + sum_rows (penalty max(0, v) - y v) + 1/2 sum_agents r'P^-1 r,
-    the first term zero up to rounding (the rows are exact at their linearization
-    point). grad [N, 4F]: :func:`_smoothing_gradient` at X; y_pair [P], y_road [R]: any
-    multipliers in [0, penalty] (the bound is tightest at the QP's own, and the last QP's
-    are close to them after a small step); f: the merit at X; excluded: the road
-    violation left out of the rows (:func:`_rows`)."""
+    Hessian of each agent (E's is exactly quadratic). So a component's share of the
+    predicted decrease is at most
+        sum_rows (penalty max(0, v) - y v) + 1/2 sum_agents r'P^-1 r,
+    and the whole predicted decrease at most the sum of those plus (f - model at X),
+    zero up to rounding (the rows are exact at their linearization point). grad [N, 4F]:
+    :func:`_smoothing_gradient` at X; y_pair [P], y_road [R]: any multipliers in [0,
+    penalty] (the bound is tightest at the QP's own, and the last QP's are close to them
+    after a small step); f: the merit at X; excluded: the road violation left out of the
+    rows (:func:`_rows`)."""
     pi, pj, pt, paxis, pext = pairs
     ri, rt, rn, rc, rh = road
     p = X[..., :2]
@@ -635,18 +670,21 @@ def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, grad, y_pair, 
         np.maximum(vp, 0.0).sum() + np.maximum(vr, 0.0).sum() + excluded)
     sp_, sr = pl >= 0, rl >= 0
     yp, yr = np.where(sp_, y_pair, 0.0), np.where(sr, y_road, 0.0)
-    rows = float(((s.penalty * np.maximum(vp, 0.0) - yp * vp)[sp_]).sum()
-                 + ((s.penalty * np.maximum(vr, 0.0) - yr * vr)[sr]).sum())
+    per = np.zeros(ncomp)
+    np.add.at(per, pl[sp_], (s.penalty * np.maximum(vp, 0.0) - yp * vp)[sp_])
+    np.add.at(per, rl[sr], (s.penalty * np.maximum(vr, 0.0) - yr * vr)[sr])
     N, F = X.shape[:2]
-    agents = np.zeros(N, bool)
-    agents[pi[sp_]] = agents[pj[sp_]] = agents[ri[sr]] = True
+    comp = np.full(N, -1)  # each agent's component (a component's rows cover its agents)
+    comp[pi[sp_]], comp[pj[sp_]], comp[ri[sr]] = pl[sp_], pl[sp_], rl[sr]
     r = grad.reshape(N, F, 4).copy()
     np.add.at(r, (pi, pt, slice(0, 2)), -yp[:, None] * paxis)
     np.add.at(r, (pj, pt, slice(0, 2)), yp[:, None] * paxis)
     np.add.at(r, (ri, rt, slice(0, 2)), -yr[:, None] * rn)
-    r = r[agents].reshape(-1, 4 * F)
-    quad = 0.5 * float(np.einsum("ai,ai->", r @ _smoothing_inverse(F, weights), r))
-    return float(f - at_x) + rows + quad
+    involved = comp >= 0
+    r = r[involved].reshape(-1, 4 * F)
+    np.add.at(per, comp[involved],
+              0.5 * np.einsum("ai,ai->a", _smoothing_solve(r, F, weights), r))
+    return float(f - at_x) + float(per.sum()), per
 
 
 def predicted_decrease(f: float, new, slack_sum: float, excluded: float,
@@ -656,6 +694,15 @@ def predicted_decrease(f: float, new, slack_sum: float, excluded: float,
     smoothing energy plus the penalty on the linearized violations there (``slack_sum``,
     recomputed from the states) and on the road violation left out of the rows."""
     return f - (_smooth_energy(new, scene, weights) + s.penalty * (slack_sum + excluded))
+
+
+def _kept(comps: list, pl: np.ndarray, rl: np.ndarray, keep: np.ndarray):
+    """(the kept components, their pair and road row labels renumbered 0.., -1 for the
+    rows of the others)."""
+    ids = np.flatnonzero(keep)
+    remap = np.full(len(keep) + 1, -1)  # remap[-1] = -1: rows of no component stay so
+    remap[ids] = np.arange(len(ids))
+    return [comps[c] for c in ids], remap[pl], remap[rl]
 
 
 def _solve_all(solvers: list, qps, threads: int):
@@ -670,7 +717,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
             time_limit: float):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
     iterations, accepted steps, merit, violation, QPs solved by an updated solver,
-    iterations stopped by :func:`decrease_bound`).
+    iterations stopped by :func:`decrease_bound`, components left out by ``skip_bound``).
     time_limit: CPU seconds on ``limit_clock``."""
     clock = limit_clock(s.qp_threads)
     c_start = clock()
@@ -678,7 +725,7 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
     q_smooth = smoothing_linear_terms(scene, weights)
     f, v = merit(X, scene, weights, s)
     radius = s.trust_radius
-    iters = accepted = failures = reused = certified = 0
+    iters = accepted = failures = reused = certified = skipped = 0
     status = SolveStatus.OPTIMAL
     while True:
         if iters >= max_iterations:
@@ -699,27 +746,38 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         if s.settled_gradient > 0:
             keep = ~_settled(X, scene, pairs, road, pl, rl, len(comps), grad,
                              s.settled_gradient)
-            ids = np.flatnonzero(keep)
-            comps = [comps[c] for c in ids]
+            comps, pl, rl = _kept(comps, pl, rl, keep)
             if not comps:
                 status = SolveStatus.OPTIMAL
                 break
-            remap = np.full(len(keep), -1)
-            remap[ids] = np.arange(len(ids))
-            pl, rl = remap[pl], remap[rl]
-        if s.stop_bound:
-            # the QPs' predicted decrease cannot reach the stopping tolerance: stop as
-            # they would (a round's last QPs only confirmed the stop; their answers were
-            # not used), without solving them
+        if s.stop_bound or s.skip_bound > 0:
             kp, kr = _constraint_keys(len(X), F, pairs, road)
             y = solvers.initial_dual(np.concatenate([kp, kr]))
             y = np.zeros(len(kp) + len(kr)) if y is None else np.clip(-y, 0.0, s.penalty)
-            if decrease_bound(X, scene, pairs, road, pl, rl, grad, y[:len(kp)], y[len(kp):],
-                              f, excluded, weights, s) <= s.tolerance * (1.0 + abs(f)):
+            total, per = decrease_bound(X, scene, pairs, road, pl, rl, len(comps), grad,
+                                        y[:len(kp)], y[len(kp):], f, excluded, weights, s)
+            stop = s.tolerance * (1.0 + abs(f))
+            if s.stop_bound and total <= stop:
+                # the QPs' predicted decrease cannot reach the stopping tolerance: stop as
+                # they would (a round's last QPs only confirmed the stop; their answers
+                # were not used), without solving them
                 iters += 1
                 certified += 1
                 status = SolveStatus.OPTIMAL
                 break
+            if s.skip_bound > 0:
+                # components whose QPs can lower the model by little keep their states,
+                # smallest bound first, while the bounds sum to skip_bound * the stop
+                order = np.argsort(per, kind="stable")
+                keep = np.ones(len(comps), bool)
+                keep[order[np.cumsum(per[order]) <= s.skip_bound * stop]] = False
+                skipped += int((~keep).sum())
+                comps, pl, rl = _kept(comps, pl, rl, keep)
+                if not comps:
+                    iters += 1
+                    certified += 1
+                    status = SolveStatus.OPTIMAL
+                    break
         rows_of = [(pl == c, rl == c) for c in range(len(comps))]  # each one's pair, road rows
         keys = [_row_keys(len(X), F, agents, pairs, road, pm, rm)
                 for agents, (pm, rm) in zip(comps, rows_of)]
@@ -778,4 +836,4 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         if radius < s.trust_min:
             status = SolveStatus.OPTIMAL_INACCURATE
             break
-    return X, status, iters, accepted, f, v, reused, certified
+    return X, status, iters, accepted, f, v, reused, certified, skipped

@@ -90,6 +90,7 @@ class SCP:
                     "seconds": out.seconds, "status": out.status.value,
                     "reused": out.reused,
                     "certified": out.certified,
+                    "skipped": out.skipped,
                     "fallback": out.accepted == 0 and not out.status.ok}
             return out.states, out.status, out.iterations, info
 

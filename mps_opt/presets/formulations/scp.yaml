@@ -30,6 +30,9 @@ settled_gradient: 1.0e-3 # a component that violates none of its rows and whose 
                        # gradient (0: solve every component)
 stop_bound: true       # stop a round where a dual bound shows its QPs could not go on (the same
                        # stop, without solving them)
+skip_bound: 0.1        # components whose QPs could lower the model by little (that bound per
+                       # component) keep their states while those bounds sum to at most this
+                       # fraction of the stopping tolerance (0: solve every unsettled one)
 qp_threads: 1          # >1: component QPs of an SCP iteration in a thread pool (same answers;
                        # no gain measured on the shared 2-core machine)
 candidate_workers: 2   # candidates refined at once, each whole by one worker (same answers
