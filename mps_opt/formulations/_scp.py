@@ -284,20 +284,34 @@ def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
 def _components(N: int, pairs, road) -> tuple[list[np.ndarray], np.ndarray]:
     """Agents coupled by pair rows, as connected components (each is an independent QP:
     the objective is separable per agent and a row couples only its pair): (agents of
-    each component, label [N] = the component index of each agent, -1 uninvolved)."""
-    from scipy.sparse.csgraph import connected_components
-
+    each component, label [N] = the component index of each agent, -1 uninvolved),
+    components in the order of their least agent index."""
     pi, pj = pairs[0], pairs[1]
     involved = np.zeros(N, bool)
     involved[pi] = involved[pj] = involved[road[0]] = True
     if not involved.any():
         return [], np.full(N, -1)
-    g = sp.coo_matrix((np.ones(len(pi)), (pi, pj)), shape=(N, N))
-    _, label = connected_components(g, directed=False)
+    # label propagation: across each coupled pair both agents take the lesser label,
+    # then each agent its label's label (pointer jumping), until nothing changes; labels
+    # only fall and stay within a component, whose least agent keeps its own, so the
+    # fixed point labels every agent with its component's least index (scipy's
+    # connected_components cost more than this on graphs of tens of agents)
+    label = np.arange(N)
+    if len(pi):
+        e = np.unique(pi * N + pj)
+        a, b = e // N, e % N
+        while True:
+            m = np.minimum(label[a], label[b])
+            nxt = label.copy()
+            np.minimum.at(nxt, a, m)
+            np.minimum.at(nxt, b, m)
+            nxt = nxt[nxt]
+            if np.array_equal(nxt, label):
+                break
+            label = nxt
     label = np.where(involved, label, -1)
     ids = np.unique(label[label >= 0])
-    # renumber to 0.. in the order of the components (the order they are solved in)
-    remap = np.full(label.max() + 2, -1)
+    remap = np.full(N + 1, -1)  # remap[-1] = -1 for the uninvolved
     remap[ids] = np.arange(len(ids))
     label = remap[label]
     return [np.flatnonzero(label == c) for c in range(len(ids))], label
@@ -456,6 +470,7 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
     status = SolveStatus.OPTIMAL
     f0 = v0 = None
     f_last = None  # the merit the last round ended at (with that round's headings)
+    X_r = None  # the states f_r, v_r were computed at (the merit with refreshed headings)
     solvers = _Solvers(backend, qp_options or {})
     for _round in range(1 if fixed else max(1, s.heading_rounds)):
         sc = scene if fixed else dataclasses.replace(
@@ -472,9 +487,11 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
             # the refreshed headings raise the merit by less than that tolerance: another
             # round mostly solves one QP only to stop again
             break
+        X_r = X
         X, status, it, acc, f, v, re, ce, sk = _rounds(X, sc, weights, s, solvers,
-                                               s.max_iterations - iters,
-                                               s.time_limit - (clock() - c_start))
+                                                       s.max_iterations - iters,
+                                                       s.time_limit - (clock() - c_start),
+                                                       (f_r, v_r))
         f_last = f
         iters += it
         accepted += acc
@@ -483,7 +500,9 @@ def scp_candidate(X0: np.ndarray, scene: CandidateScene, weights: SmoothingWeigh
         skipped += sk
         if acc == 0 or iters >= s.max_iterations or status == SolveStatus.TIME_LIMIT:
             break
-    if not fixed:  # report the merit with the headings the result will be given
+    if not fixed and X is X_r:  # no step since the headings were last refreshed
+        f, v = f_r, v_r
+    elif not fixed:  # report the merit with the headings the result will be given
         sc = dataclasses.replace(
             scene, heading=heading_from_velocity(X[..., 2:], scene.heading0, scene.min_speed))
         sc = dataclasses.replace(sc, road=road_half_planes(X, sc), disc=_slow(X, s))
@@ -714,16 +733,17 @@ def _solve_all(solvers: list, qps, threads: int):
 
 
 def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations: int,
-            time_limit: float):
+            time_limit: float, start: tuple | None = None):
     """Trust-region SCP iterations with the scene's headings held. Returns (X, status,
     iterations, accepted steps, merit, violation, QPs solved by an updated solver,
-    iterations stopped by :func:`decrease_bound`, components left out by ``skip_bound``).
-    time_limit: CPU seconds on ``limit_clock``."""
+    iterations stopped by :func:`decrease_bound`, components left out by ``skip_bound``);
+    X is the object given when no step was accepted. time_limit: CPU seconds on
+    ``limit_clock``; start: ``merit(X, scene, weights, s)`` where the caller has it."""
     clock = limit_clock(s.qp_threads)
     c_start = clock()
     F = X.shape[1]
     q_smooth = smoothing_linear_terms(scene, weights)
-    f, v = merit(X, scene, weights, s)
+    f, v = merit(X, scene, weights, s) if start is None else start
     radius = s.trust_radius
     iters = accepted = failures = reused = certified = skipped = 0
     status = SolveStatus.OPTIMAL
