@@ -516,10 +516,11 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
     assert checked >= 5
 
 
-def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
+def _qps_and_candidates(monkeypatch, hist, props, **settings):
+    """(QPs solved, per-candidate info) of an scp refinement, one candidate at a time,
+    of ``refine_top`` (6 unless set) candidates per rollout, with ``settings``."""
     import mps_opt.formulations._scp as S
 
-    hist, props = _real_scene_inputs()
     solve_all = S._solve_all
     count = [0]
 
@@ -528,15 +529,18 @@ def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
         return solve_all(solvers, qps, threads)
 
     monkeypatch.setattr(S, "_solve_all", counting)
-    out = {}
-    for tol in (0.0, 1e-3):
-        count[0] = 0
-        # no component left out by the decrease bound (it would leave out the settled ones)
-        res = build_formulation(SCPConfig(temperature=0.0, settled_gradient=tol,
-                                          skip_bound=0.0)).refine(
-            hist, props, np.random.default_rng(0))
-        out[tol] = (count[0], res.info["candidates"][0])
-    (n0, a), (n1, b) = out[0.0], out[1e-3]
+    cfg = SCPConfig(temperature=0.0, candidate_workers=1, **{"refine_top": 6, **settings})
+    res = build_formulation(cfg).refine(hist, props, np.random.default_rng(0))
+    return count[0], res.info["candidates"]
+
+
+def test_settled_gradient_solves_fewer_qps_to_the_same_merit(monkeypatch):
+    hist, props = _real_scene_inputs()
+    # one candidate; no component left out by the decrease bound (it would leave out the
+    # settled ones)
+    (n0, (a,)), (n1, (b,)) = (
+        _qps_and_candidates(monkeypatch, hist, props, refine_top=1, settled_gradient=tol,
+                            skip_bound=0.0) for tol in (0.0, 1e-3))
     assert n1 < n0
     assert a["status"] == b["status"] == "optimal"
     tol = SCPConfig().tolerance * (1.0 + abs(a["merit"]))
@@ -650,25 +654,9 @@ def test_decrease_bound_is_never_below_the_predicted_decrease(monkeypatch):
 def test_stop_bound_solves_fewer_qps_to_the_same_merit(monkeypatch):
     # the stop is the same; the QPs it skips would have left their duals and sessions to
     # later heading rounds, so those rounds' answers may move within the QP tolerance
-    import mps_opt.formulations._scp as S
-
     hist, props = _real_scene_inputs(rollouts=2, candidates=6)
-    solve_all = S._solve_all
-    count = [0]
-
-    def counting(solvers, qps, threads):
-        count[0] += len(qps)
-        return solve_all(solvers, qps, threads)
-
-    monkeypatch.setattr(S, "_solve_all", counting)
-    out = {}
-    for on in (False, True):
-        count[0] = 0
-        res = build_formulation(SCPConfig(temperature=0.0, refine_top=6, candidate_workers=1,
-                                          stop_bound=on)).refine(
-            hist, props, np.random.default_rng(0))
-        out[on] = (count[0], res.info["candidates"])
-    (n0, a), (n1, b) = out[False], out[True]
+    n0, a = _qps_and_candidates(monkeypatch, hist, props, stop_bound=False)
+    n1, b = _qps_and_candidates(monkeypatch, hist, props, stop_bound=True)
     assert n1 < n0
     assert sum(c["certified"] for c in b) > 0 and sum(c["certified"] for c in a) == 0
     for ca, cb in zip(a, b):
@@ -677,28 +665,12 @@ def test_stop_bound_solves_fewer_qps_to_the_same_merit(monkeypatch):
         assert abs(ca["merit"] - cb["merit"]) <= tol
 
 
-def test_skip_bound_solves_fewer_qps_to_the_same_merit(monkeypatch):
+def test_skip_bound_solves_fewer_qps_to_no_higher_merit(monkeypatch):
     # components whose QPs could lower the model by at most a tenth of the stopping
-    # tolerance (together) keep their states: fewer QPs, the same merit within it
-    import mps_opt.formulations._scp as S
-
+    # tolerance (together) keep their states: far fewer QPs, and no higher merits
     hist, props = _real_scene_inputs(rollouts=2, candidates=6)
-    solve_all = S._solve_all
-    count = [0]
-
-    def counting(solvers, qps, threads):
-        count[0] += len(qps)
-        return solve_all(solvers, qps, threads)
-
-    monkeypatch.setattr(S, "_solve_all", counting)
-    out = {}
-    for skip in (0.0, 0.1):
-        count[0] = 0
-        res = build_formulation(SCPConfig(temperature=0.0, refine_top=6, candidate_workers=1,
-                                          skip_bound=skip)).refine(
-            hist, props, np.random.default_rng(0))
-        out[skip] = (count[0], res.info["candidates"])
-    (n0, a), (n1, b) = out[0.0], out[0.1]
+    n0, a = _qps_and_candidates(monkeypatch, hist, props, skip_bound=0.0)
+    n1, b = _qps_and_candidates(monkeypatch, hist, props, skip_bound=0.1)
     assert n1 < 0.6 * n0  # measured: 333 QPs against 849
     assert sum(c["skipped"] for c in b) > 0 and sum(c["skipped"] for c in a) == 0
     # a candidate's SCP is non-convex: other QPs on the way can end at another local
