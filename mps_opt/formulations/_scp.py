@@ -181,7 +181,10 @@ def _pairs(X, H, scene: CandidateScene, reach: float):
     # never near: most pairs of a scene, left out before the per-step test (which keeps
     # the same (pair, step) order on the rest)
     xy = X[..., :2]
-    lo, hi = xy.min(1), xy.max(1)  # [N, 2]
+    # [N, 2]: reduced along a contiguous last axis (numpy's reduction over the middle
+    # axis of the strided [N, F, 2] view took 14x as long)
+    per_axis = np.ascontiguousarray(xy.transpose(0, 2, 1))
+    lo, hi = per_axis.min(2), per_axis.max(2)
     gap = np.maximum(lo[iu] - hi[ju], lo[ju] - hi[iu]).max(-1)
     cand = gap < diag[iu] + diag[ju] + reach
     iu, ju = iu[cand], ju[cand]
