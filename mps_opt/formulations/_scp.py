@@ -608,29 +608,37 @@ def _smoothing_gradient(X, scene, q_smooth, weights) -> np.ndarray:
     return (P1 @ z.reshape(len(z), -1).T).T + q_smooth
 
 
-def _settled(X, scene, pairs, road, pl, rl, ncomp: int, grad, tol: float):
-    """[C] components already at their QP's optimum: no row violated at X (a pair row's
-    ``axis . (c_i - c_j) >= h_i + h_j + need``, a road row's box clearance >= need) and
-    every agent's smoothing gradient ``grad`` [N, 4F] (:func:`_smoothing_gradient`) at X
-    within ``tol`` (inf-norm). Then X with zero slacks is feasible and meets the QP's KKT
+def row_violations(X, scene: CandidateScene, pairs, road) -> tuple[np.ndarray, np.ndarray]:
+    """(pair [P], road [R]): each row's linearized violation at X, ``l - a'X``: a pair
+    row's ``h_i + h_j + need - axis . (c_i - c_j)``, a road row's need minus its box
+    clearance (positive where violated; exact at X, the linearization point)."""
+    pi, pj, pt, paxis, pext = pairs
+    ri, rt, rn, rc, rh = road
+    p = X[..., :2]
+    return (pext - dot2(paxis, p[pi, pt] - p[pj, pt]),
+            rh + scene.road_need[ri] - dot2(rn, p[ri, rt] - rc))
+
+
+def _settled(viol, pairs, road, pl, rl, ncomp: int, grad, tol: float):
+    """[C] components already at their QP's optimum: no row violated at X (``viol``, the
+    rows' violations by :func:`row_violations`, none positive) and every agent's
+    smoothing gradient ``grad`` [N, 4F] (:func:`_smoothing_gradient`) at X within ``tol``
+    (inf-norm). Then X with zero slacks is feasible and meets the QP's KKT
     conditions (multipliers zero on its rows and the trust box, ``penalty`` on the slack
     bounds) up to a stationarity residual of ``tol``: the QP's optimum could lower its
     objective only by what that residual allows (on a real scene at 1e-3: by 5.6e-7 at
     most, tests)."""
-    pi, pj, pt, paxis, pext = pairs
-    ri, rt, rn, rc, rh = road
-    p = X[..., :2]
-    viol = np.zeros(ncomp, bool)
-    bad = dot2(paxis, p[pi, pt] - p[pj, pt]) < pext
-    viol[pl[bad]] = True
-    bad = dot2(rn, p[ri, rt] - rc) < rh + scene.road_need[ri]
-    viol[rl[bad]] = True
+    pi, pj, ri = pairs[0], pairs[1], road[0]
+    vp, vr = viol
+    violated = np.zeros(ncomp, bool)
+    violated[pl[vp > 0]] = True
+    violated[rl[vr > 0]] = True
     g = np.abs(grad).max(1)  # [N]
     worst = np.zeros(ncomp)
     np.maximum.at(worst, pl, g[pi])
     np.maximum.at(worst, pl, g[pj])
     np.maximum.at(worst, rl, g[ri])
-    return ~viol & (worst <= tol)
+    return ~violated & (worst <= tol)
 
 
 @functools.lru_cache(maxsize=8)
@@ -661,7 +669,7 @@ def _smoothing_solve(r: np.ndarray, F: int, weights: SmoothingWeights) -> np.nda
                                          check_finite=False).T
 
 
-def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, ncomp: int, grad,
+def decrease_bound(X, scene: CandidateScene, pairs, road, viol, pl, rl, ncomp: int, grad,
                    y_pair, y_road, f: float, excluded: float, weights: SmoothingWeights,
                    s: SCPSettings) -> tuple[float, np.ndarray]:
     """(total, per component [C]): upper bounds on the predicted decrease that the QPs at
@@ -678,16 +686,15 @@ def decrease_bound(X, scene: CandidateScene, pairs, road, pl, rl, ncomp: int, gr
     predicted decrease is at most
         sum_rows (penalty max(0, v) - y v) + 1/2 sum_agents r'P^-1 r,
     and the whole predicted decrease at most the sum of those plus (f - model at X),
-    zero up to rounding (the rows are exact at their linearization point). grad [N, 4F]:
+    zero up to rounding (the rows are exact at their linearization point). viol: the
+    rows' violations v (:func:`row_violations`); grad [N, 4F]:
     :func:`_smoothing_gradient` at X; y_pair [P], y_road [R]: any multipliers in [0,
     penalty] (the bound is tightest at the QP's own, and the last QP's are close to them
     after a small step); f: the merit at X; excluded: the road violation left out of the
     rows (:func:`_rows`)."""
-    pi, pj, pt, paxis, pext = pairs
-    ri, rt, rn, rc, rh = road
-    p = X[..., :2]
-    vp = pext - dot2(paxis, p[pi, pt] - p[pj, pt])
-    vr = rh + scene.road_need[ri] - dot2(rn, p[ri, rt] - rc)
+    pi, pj, pt, paxis, _ = pairs
+    ri, rt, rn, _, _ = road
+    vp, vr = viol
     at_x = _smooth_energy(X, scene, weights) + s.penalty * (
         np.maximum(vp, 0.0).sum() + np.maximum(vr, 0.0).sum() + excluded)
     sp_, sr = pl >= 0, rl >= 0
@@ -765,30 +772,29 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
         slack_sum = 0.0
         failed = None
         pl, rl = label[pairs[0]], label[road[0]]
-        grad = _smoothing_gradient(X, scene, q_smooth, weights)
+        bounds = s.stop_bound or s.skip_bound > 0
+        if s.settled_gradient > 0 or bounds:  # what the settled test and the bound share
+            viol = row_violations(X, scene, pairs, road)
+            grad = _smoothing_gradient(X, scene, q_smooth, weights)
         if s.settled_gradient > 0:
-            keep = ~_settled(X, scene, pairs, road, pl, rl, len(comps), grad,
-                             s.settled_gradient)
+            keep = ~_settled(viol, pairs, road, pl, rl, len(comps), grad, s.settled_gradient)
             comps, pl, rl = _kept(comps, pl, rl, keep)
             if not comps:
                 status = SolveStatus.OPTIMAL
                 break
-        if s.stop_bound or s.skip_bound > 0:
+        if bounds:
             kp, kr = _constraint_keys(len(X), F, pairs, road)
             y = solvers.initial_dual(np.concatenate([kp, kr]))
             y = np.zeros(len(kp) + len(kr)) if y is None else np.clip(-y, 0.0, s.penalty)
-            total, per = decrease_bound(X, scene, pairs, road, pl, rl, len(comps), grad,
-                                        y[:len(kp)], y[len(kp):], f, excluded, weights, s)
+            total, per = decrease_bound(X, scene, pairs, road, viol, pl, rl, len(comps),
+                                        grad, y[:len(kp)], y[len(kp):], f, excluded,
+                                        weights, s)
             stop = s.tolerance * (1.0 + abs(f))
-            if s.stop_bound and total <= stop:
-                # the QPs' predicted decrease cannot reach the stopping tolerance: stop as
-                # they would (a round's last QPs only confirmed the stop; their answers
-                # were not used), without solving them
-                iters += 1
-                certified += 1
-                status = SolveStatus.OPTIMAL
-                break
-            if s.skip_bound > 0:
+            # the QPs' predicted decrease cannot reach the stopping tolerance: stop as
+            # they would (a round's last QPs only confirmed the stop; their answers were
+            # not used), without solving them
+            certify = s.stop_bound and total <= stop
+            if not certify and s.skip_bound > 0:
                 # components whose QPs can lower the model by little keep their states,
                 # smallest bound first, while the bounds sum to skip_bound * the stop
                 order = np.argsort(per, kind="stable")
@@ -796,11 +802,12 @@ def _rounds(X, scene, weights, s: SCPSettings, solvers: _Solvers, max_iterations
                 keep[order[np.cumsum(per[order]) <= s.skip_bound * stop]] = False
                 skipped += int((~keep).sum())
                 comps, pl, rl = _kept(comps, pl, rl, keep)
-                if not comps:
-                    iters += 1
-                    certified += 1
-                    status = SolveStatus.OPTIMAL
-                    break
+                certify = not comps  # every component left out: nothing to solve
+            if certify:
+                iters += 1
+                certified += 1
+                status = SolveStatus.OPTIMAL
+                break
         rows_of = [(pl == c, rl == c) for c in range(len(comps))]  # each one's pair, road rows
         keys = [_row_keys(len(X), F, agents, pairs, road, pm, rm)
                 for agents, (pm, rm) in zip(comps, rows_of)]

@@ -477,9 +477,10 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
     rounds = []
     settled = S._settled
 
-    def record(X, scene, pairs, road, pl, rl, ncomp, grad, tol):
-        flags = settled(X, scene, pairs, road, pl, rl, ncomp, grad, tol)
-        rounds.append((X.copy(), flags, []))
+    def record(*args):
+        flags = settled(*args)
+        grad = args[-2]  # [N, 4F]
+        rounds.append((grad.shape[1] // 4, flags, []))
         return np.zeros_like(flags)  # solve every component
 
     build = S._component_qp
@@ -498,7 +499,7 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
         hist, props, np.random.default_rng(0))
     clarabel = get_backend("clarabel")
     checked = 0
-    for X, flags, qps in rounds:
+    for F, flags, qps in rounds:
         assert len(flags) == len(qps)
         for (agents, qp), flag in zip(qps, flags):
             if not flag:
@@ -507,11 +508,11 @@ def test_settled_components_are_already_at_their_qp_optimum(monkeypatch):
             assert res.status.ok
             x = np.asarray(res.solution).reshape(-1)
             x0 = qp.initial
-            assert np.all(x0[len(agents) * 4 * X.shape[1]:] == 0)  # no row violated at X
+            assert np.all(x0[len(agents) * 4 * F:] == 0)  # no row violated at X
             obj = lambda v: 0.5 * v @ (qp.P @ v) + qp.q @ v  # noqa: E731
             # at most this much lower anywhere (measured: 5.6e-7, moves of 0.2 mm at most)
             assert obj(x0) - obj(x) <= 1e-5
-            assert np.abs(x - x0)[: len(agents) * 4 * X.shape[1]].max() < 1e-3
+            assert np.abs(x - x0)[: len(agents) * 4 * F].max() < 1e-3
             checked += 1
     assert checked >= 5
 
@@ -603,7 +604,7 @@ def test_decrease_bound_is_never_below_the_predicted_decrease(monkeypatch):
     build, solve_all = S._component_qp, S._solve_all
 
     def spy_bound(*a):
-        f, s = a[10], a[13]
+        f, s = a[11], a[14]
         total, per = bound(*a)
         seen.append({"bound": total, "per": per, "tol": s.tolerance * (1.0 + abs(f)),
                      "qps": []})
