@@ -14,7 +14,8 @@ for agreement tests). With ``screen_families`` (default) a trajectory's QP first
 the row families (speed / acceleration / road edge) that its unconstrained optimum
 violates (mostly acceleration only: 640 of 1360 rows); where a dropped family binds at
 that optimum the QP is solved again with that family added (exact, see
-``_solve_screened``). A failed
+``_solve_screened``), starting from the relaxation's row multipliers (``warm_duals``:
+the active set then starts at the relaxation's active set). A failed
 QP keeps the unconstrained optimum (the two_step answer for that trajectory) and counts as
 a fallback; its status is reported.
 
@@ -29,6 +30,7 @@ interior point), ``piqp`` and ``clarabel`` give the same optima.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import Counter
 
@@ -38,7 +40,8 @@ from pydantic import Field
 
 from mps_opt.data.types import ObjectType
 from mps_opt.factors.graph import CandidateBatch, prepare
-from mps_opt.formulations._constrained import FAMILIES, constrained_smoothing_qp, violations
+from mps_opt.formulations._constrained import (FAMILIES, constrained_smoothing_qp, family_rows,
+                                               violations)
 from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.formulations.base import FormulationConfig, Refinement, SolverSlot, _Strict
 from mps_opt.formulations.selection import softmin_draw
@@ -101,6 +104,10 @@ class ConstrainedQPConfig(FormulationConfig):
     # and (with screen) first only the row families it violates, re-solved with a dropped
     # family added where it binds (exact; see _solve_screened)
     screen_families: bool = True
+    # a re-solve with an added family starts from the relaxation's row multipliers
+    # (backends that report them and take a dual warm start; the same optima to the
+    # backend's tolerance, see _solve_chunks)
+    warm_duals: bool = True
     tolerance: float = Field(1e-6, ge=0)  # violation (m, m/s) counted as a violation
 
 
@@ -337,7 +344,7 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     st = np.empty(B, dtype=object)
     resolved: Counter = Counter()
     if not (cfg.screen and cfg.screen_families) or v is None:
-        iterations = _solve_chunks(backend, build, everything, FAMILIES, sol, st, resolved)
+        iterations, _ = _solve_chunks(backend, build, everything, FAMILIES, sol, st, resolved)
         return sol, st, iterations, resolved
     bits = 1 << np.arange(len(FAMILIES))
     full = int(bits.sum())
@@ -345,14 +352,18 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     need[~need.any(1)] = True  # (never: idx holds the violating trajectories only)
     iterations = 0
     todo = everything
+    duals = None  # [B, every row]: the multipliers of the re-solved items' relaxations
     for _ in range(len(FAMILIES)):
         codes = need[todo] @ bits
+        solved = []  # (items, their rows in the full pattern, multipliers or None)
         for code in np.unique(codes):  # one backend call per family set
             items = todo[codes == code]
-            its = _solve_chunks(backend, build, items,
-                                [f for i, f in enumerate(FAMILIES) if code >> i & 1], sol, st,
-                                resolved)
+            fams = [f for i, f in enumerate(FAMILIES) if code >> i & 1]
+            rows = family_rows(F, S, fams)
+            its, d = _solve_chunks(backend, build, items, fams, sol, st, resolved,
+                                   None if duals is None else duals[items[:, None], rows])
             iterations = max(iterations, its)
+            solved.append((items, rows, d))
         todo = todo[codes != full]  # solved with every row: done
         if not len(todo):
             break
@@ -367,6 +378,19 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
         redo = add.any(1)
         need[todo[redo]] |= add[redo]
         todo = todo[redo]
+        if cfg.warm_duals and len(todo):
+            # a re-solve starts from its relaxation's multipliers: a dual active set then
+            # begins at the relaxation's active set instead of finding it row by row
+            # (in a captured batch of the bundled scene's 720-row QPs, 78 of the ~80 rows
+            # active at the optimum were acceleration rows)
+            if duals is None:
+                duals = np.zeros((B, len(family_rows(F, S, FAMILIES))))
+            again = np.zeros(B, bool)
+            again[todo] = True
+            for items, rows, d in solved:
+                sel = again[items]
+                if d is not None and sel.any():
+                    duals[items[sel][:, None], rows] = d[sel]
     return sol, st, iterations, resolved
 
 
@@ -443,21 +467,35 @@ def _status_codes(statuses) -> tuple[np.ndarray, list[SolveStatus]]:
     return codes, [SolveStatus(s) for s in index]
 
 
-def _solve_chunks(backend, build, items, families, sol, st, resolved) -> int:
+def _solve_chunks(backend, build, items, families, sol, st, resolved,
+                  initial_dual=None) -> tuple[int, np.ndarray | None]:
     """Solve the QPs of ``items`` with the rows of ``families`` into sol [B, F, 4] and
     st [B] (in place; the backends' re-solves added to ``resolved``), QP_CHUNK
-    trajectories per backend call; returns the largest iteration count. Chunks keep the
+    trajectories per backend call; returns (the largest iteration count, the row
+    multipliers [len(items), m] of the answers in OSQP's sign where the backend reports
+    them (its ``extras["dual"]``), else None). ``initial_dual`` [len(items), m]: the QPs'
+    dual warm start (0: none). Chunks keep the
     batch's arrays (A's per-item values: ~32 KB per trajectory with the road-edge rows)
     small enough to be reused by the allocator instead of being mapped afresh per call:
     on the bundled scene at K = 32, peak memory 2.17 -> 1.70 GB. The optima do not
     depend on the chunks; the last bits can (1e-12 m on a real scene with chunks of 7),
     as a backend may treat the A entries equal in every item of its batch as constants."""
     iterations = 0
+    duals = []
     for start in range(0, len(items), QP_CHUNK):
         part = items[start:start + QP_CHUNK]
-        res = backend.solve(build(part, families))
+        qp = build(part, families)
+        if initial_dual is not None:
+            y0 = initial_dual[start:start + QP_CHUNK]
+            if y0.any():
+                qp = dataclasses.replace(qp, initial_dual=y0)
+        res = backend.solve(qp)
         resolved.update(res.extras.get("resolved", {}))
         sol[part] = np.asarray(res.solution)
         st[part] = list(np.asarray(res.statuses).reshape(-1))
         iterations = max(iterations, res.iterations)
-    return iterations
+        d = res.extras.get("dual")
+        duals.append(None if d is None else np.asarray(d).reshape(len(part), -1))
+    if not duals or any(d is None for d in duals):
+        return iterations, None
+    return iterations, duals[0] if len(duals) == 1 else np.concatenate(duals)

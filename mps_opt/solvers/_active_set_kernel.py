@@ -29,6 +29,11 @@ instead: M_W's entries are H's, and A x is formed from H's rows (:func:`_shared_
 is formed once at the end.
 
 Both triangular solves with L read its rows (contiguous); so does the new column.
+
+A warm start (:func:`_warm_set`) builds W and L from the rows of given multipliers the
+way the steps would (one new column and row of L per row) and takes the multipliers of
+the equality-constrained optimum on W, so it is a point of the method (or, where one of
+them is negative, none: then the item starts cold).
 """
 
 from __future__ import annotations
@@ -143,10 +148,102 @@ def _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, dinv, p, x, Ax):
     _a_mult(indptr, cols, a, x, Ax)
 
 
+@numba.njit(cache=True, inline="always")
+def _column(shared, H, C, indptr, cols, a, k, wrow, wsign, prow, psign, cgp, gcp):
+    """The new column of M_W for the side (prow, psign): gcp[:k] = G_W C g_p; returns
+    g_p C g_p. With a shared H its entries are H's; else from C g_p (cgp [n]), formed once
+    (C's rows are contiguous; a pair per w would gather nnz(g)^2 scattered entries of C)."""
+    if shared:
+        for w in range(k):
+            gcp[w] = wsign[w] * psign * H[wrow[w], prow]
+        return H[prow, prow]
+    for i in range(len(cgp)):
+        cgp[i] = 0.0
+    for e in range(indptr[prow], indptr[prow + 1]):
+        _axpy(psign * a[e], C[cols[e]], cgp)
+    for w in range(k):
+        gcp[w] = wsign[w] * _row_dot(indptr, cols, a, wrow[w], cgp)
+    return psign * _row_dot(indptr, cols, a, prow, cgp)
+
+
+@numba.njit(cache=True, inline="always")
+def _forward(L, b, k, y):
+    """y[:k] = L^-1 b[:k] (L's rows: contiguous)."""
+    for i in range(k):
+        acc = b[i]
+        for t in range(i):
+            acc -= L[i, t] * y[t]
+        y[i] = acc / L[i, i]
+
+
+@numba.njit(cache=True, inline="always")
+def _backward(L, y, k, r):
+    """r[:k] = L'^-1 y[:k] by rows of L (contiguous), not its columns."""
+    for i in range(k):
+        r[i] = y[i]
+    for t in range(k - 1, -1, -1):
+        r[t] /= L[t, t]
+        rt = r[t]
+        for i in range(t):
+            r[i] -= L[t, i] * rt
+
+
 @numba.njit(cache=True)
-def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
-                tol_dual, dependence, max_iter, max_active):
-    """One item; x [n] gets the answer. Returns (status, steps).
+def _warm_set(y0, l, u, Ax0, shared, H, C, indptr, cols, a, dependence, tol_dual, limit, wrow,
+              wsign, lam, L, gcp, y, cgp):
+    """The active set of the multipliers y0 [m] (OSQP's sign: > 0 the upper side of a row
+    is active, < 0 its lower side), in place in wrow / wsign / lam / L; returns its size
+    (0: start cold). Rows are taken in order and a side linearly dependent on those
+    before it is left out; the multipliers are then those of the equality-constrained
+    optimum on the set, ``lambda = M_W^-1 (G_W x0 - h_W)`` (x0 the unconstrained
+    optimum), so the start is a true point of the method whatever y0 was: where one of
+    them is negative beyond the dual tolerance (y0 is not the answer of a QP on a subset
+    of these rows) the set is not dual feasible, and the item starts cold."""
+    k = 0
+    for r in range(len(y0)):
+        if y0[r] == 0.0:
+            continue
+        sgn = 1.0 if y0[r] > 0.0 else -1.0
+        if not np.isfinite(u[r] if sgn > 0.0 else l[r]):
+            continue
+        if k >= limit or k >= len(wrow) - 1:
+            return 0
+        gpcp = _column(shared, H, C, indptr, cols, a, k, wrow, wsign, r, sgn, cgp, gcp)
+        _forward(L, gcp, k, y)
+        gd = gpcp
+        for i in range(k):
+            gd -= y[i] * y[i]
+        if not (gd > dependence * gpcp):
+            continue  # dependent on the rows before it
+        for i in range(k):
+            L[k, i] = y[i]
+        L[k, k] = np.sqrt(gd)
+        wrow[k] = r
+        wsign[k] = sgn
+        k += 1
+    if k == 0:
+        return 0
+    for w in range(k):  # G_W x0 - h_W
+        r = wrow[w]
+        gcp[w] = Ax0[r] - u[r] if wsign[w] > 0.0 else l[r] - Ax0[r]
+    _forward(L, gcp, k, y)
+    _backward(L, y, k, lam)
+    lmax = 0.0
+    for w in range(k):
+        lmax = max(lmax, abs(lam[w]))
+    for w in range(k):
+        if lam[w] < -tol_dual * (1.0 + lmax):
+            return 0
+        lam[w] = max(lam[w], 0.0)
+    return k
+
+
+@numba.njit(cache=True)
+def _solve_item(q, l, u, av, y0, x, dual, C, H, Pb, Lb, p, indptr, cols, const, slot,
+                tol_feas, tol_dual, dependence, max_iter, max_active):
+    """One item; x [n] gets the answer and dual [m] (if not empty) its multipliers in
+    OSQP's sign (y0 [m], if not empty: a warm start in the same sign, see
+    :func:`_warm_set`). Returns (status, steps).
 
     The new column of M_W is G_W (C g_p), C g_p formed once per added row; the primal
     point is only formed when a row joins W (a banded solve with the factor Lb of P and
@@ -162,6 +259,11 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
         dinv[j] = 1.0 / Lb[j * (p + 1)]
     limit = min(max_active, n)
     cap = min(limit, 32)  # grown by doubling: most sets are small
+    warm = 0
+    for r in range(len(y0)):
+        warm += y0[r] != 0.0
+    while cap < min(limit, warm + 1):
+        cap = min(limit, 2 * cap)
     wrow = np.empty(cap, np.int64)
     wsign = np.empty(cap)
     lam = np.empty(cap)
@@ -180,6 +282,19 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
     shared = H.shape[0] == m and m > 0
     cgp = np.empty(n)  # C g_p
     Ax0 = Ax.copy() if shared else Ax
+    if warm:
+        k = _warm_set(y0, l, u, Ax, shared, H, C, indptr, cols, a, dependence, tol_dual, limit,
+                      wrow, wsign, lam, L, gcp, y, cgp)
+        if k:
+            for w in range(k):
+                if wsign[w] > 0:
+                    ub[wrow[w]] = np.inf
+                else:
+                    lb[wrow[w]] = -np.inf
+            if shared:
+                _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax)
+            else:
+                _primal(q, indptr, cols, a, k, wrow, wsign, lam, Lb, dinv, p, x, Ax)
     while status < 0:
         # the most violated side not in W
         best = tolp
@@ -205,19 +320,7 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
             L2 = np.empty((cap, cap))
             L2[:k, :k] = L[:k, :k]
             L = L2
-        if shared:  # the new column of M_W, G_W C g_p: H's entries
-            gpcp = H[prow, prow]
-            for w in range(k):
-                gcp[w] = wsign[w] * psign * H[wrow[w], prow]
-        else:  # from C g_p, formed once (C's rows are contiguous; a pair per w would
-            # gather nnz(g)^2 scattered entries of C)
-            for i in range(n):
-                cgp[i] = 0.0
-            for e in range(indptr[prow], indptr[prow + 1]):
-                _axpy(psign * a[e], C[cols[e]], cgp)
-            gpcp = psign * _row_dot(indptr, cols, a, prow, cgp)
-            for w in range(k):
-                gcp[w] = wsign[w] * _row_dot(indptr, cols, a, wrow[w], cgp)
+        gpcp = _column(shared, H, C, indptr, cols, a, k, wrow, wsign, prow, psign, cgp, gcp)
         viol = best  # g_p x - h_p, followed along the steps (g_p . d = (G d)_p)
         lam_p = 0.0
         while True:
@@ -226,18 +329,8 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
                 status = MAX_ITERATIONS
                 break
             # r = M_W^-1 G_W c_p (y = L^-1 G_W c_p on the way: the new row of L)
-            for i in range(k):
-                acc = gcp[i]
-                for t in range(i):
-                    acc -= L[i, t] * y[t]
-                y[i] = acc / L[i, i]
-            for i in range(k):  # L' r = y by rows of L (contiguous), not its columns
-                r_w[i] = y[i]
-            for t in range(k - 1, -1, -1):
-                r_w[t] /= L[t, t]
-                rt = r_w[t]
-                for i in range(t):
-                    r_w[i] -= L[t, i] * rt
+            _forward(L, gcp, k, y)
+            _backward(L, y, k, r_w)
             # (G d)_p = g_p C g_p - (G_W C g_p)' M_W^-1 (G_W C g_p): the Schur complement
             gd_p = gpcp
             for i in range(k):
@@ -318,20 +411,24 @@ def _solve_item(q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_
               and res <= tol_dual * (1.0 + scale))
         if not ok:
             status = NUMERICAL_ERROR
+        elif len(dual):
+            for w in range(k):
+                dual[wrow[w]] = wsign[w] * lam[w]
     return status, steps
 
 
 @numba.njit(cache=True, parallel=True)
-def _solve_batch(items, q, l, u, av, x, C, H, Pb, Lb, p, indptr, cols, const, slot, tol_feas,
-                 tol_dual, dependence, max_iter, max_active, status, iters):
+def _solve_batch(items, q, l, u, av, y0, x, dual, C, H, Pb, Lb, p, indptr, cols, const, slot,
+                 tol_feas, tol_dual, dependence, max_iter, max_active, status, iters):
     """The items ``items`` of the batch, in place in x [B, n], status and iters [B]
     (data as :func:`mps_opt.solvers._ipm_kernel._solve_batch`; C [n, n] = P^-1, H [m, m]
     = A C A' where every item has the same A, else [0, 0]; Pb / Lb [n (p+1)] the band of
     P and of its Cholesky factor)."""
     for t in numba.prange(len(items)):
         b = items[t]
-        st, it = _solve_item(q[b], l[b], u[b], av[b], x[b], C, H, Pb, Lb, p, indptr, cols,
-                             const, slot, tol_feas, tol_dual, dependence, max_iter, max_active)
+        st, it = _solve_item(q[b], l[b], u[b], av[b], y0[b], x[b], dual[b], C, H, Pb, Lb, p,
+                             indptr, cols, const, slot, tol_feas, tol_dual, dependence,
+                             max_iter, max_active)
         status[b] = st
         iters[b] = it
 

@@ -307,7 +307,8 @@ def qp_items(qp: QuadraticProgram, rows: np.ndarray, batch) -> QuadraticProgram:
                                l=np.broadcast_to(qp.l, batch + qp.l.shape[-1:]).reshape(B, -1)[rows],
                                u=np.broadcast_to(qp.u, batch + qp.u.shape[-1:]).reshape(B, -1)[rows],
                                A_values=cut(qp.A_values), P_values=cut(qp.P_values),
-                               initial=cut(qp.initial), valid=None, variable_shape=None,
+                               initial=cut(qp.initial), initial_dual=cut(qp.initial_dual),
+                               valid=None, variable_shape=None,
                                offset=None, constant=None)
 
 

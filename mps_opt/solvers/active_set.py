@@ -21,7 +21,21 @@ KKT conditions of the original QP at x formed from the final multipliers:
     dual     lambda >= -tol_dual (1 + ||lambda||_inf),
     stationarity  ||P x + q + G' lambda||_inf <= tol_dual (1 + max(||q||, ||Px||, ||G' lambda||)_inf)
 
-(complementarity holds by construction). Verified items get OPTIMAL; items that need
+(complementarity holds by construction). The multipliers of verified items are reported
+in ``extras["dual"]`` [B..., m] in OSQP's sign (``y > 0``: the upper side of a row is
+active, ``y < 0`` its lower side, 0 elsewhere and for items not verified).
+
+Dual warm start (``initial_dual``, the same sign): an item starts at the active set of
+the rows with a nonzero ``y0`` (in row order, a side linearly dependent on the ones
+before it left out) with the multipliers of the equality-constrained optimum on that set,
+not y0's values, so the start is a point of the method whatever y0 was; where one of
+those multipliers is negative (y0 is not the answer of a QP on a subset of these rows:
+the set is not dual feasible) the item starts cold. The multipliers of a relaxation (the
+same P, q and rows, fewer of them) are such a point, and the method then only adds what
+the new rows change (constrained_qp's re-solves: ~1 step instead of ~20 on the test
+scene). The optimum is the same; the path and so the last digits are not.
+
+Verified items get OPTIMAL; items that need
 more than ``max_iter`` steps get MAX_ITERATIONS, items whose set would exceed
 ``max_active`` rows or that fail the check NUMERICAL_ERROR, proven infeasible ones
 INFEASIBLE. With ``retry_failed`` all of these are re-solved by the ``fallback``
@@ -145,6 +159,7 @@ class ActiveSetBackend(FallbackQPBackend):
             return self._unsupported(qp, f"band of P {pat.p_bandwidth} > max_bandwidth", cfg, t0)
         x, statuses, iters, todo = start_items(qp, batch, B, finite, item)
         shared = False
+        dual = None
         if len(todo):
             from mps_opt.compiled import kernel_threads
             from mps_opt.solvers._active_set_kernel import solve_batch
@@ -160,13 +175,16 @@ class ActiveSetBackend(FallbackQPBackend):
             code = np.zeros(B, np.int64)
             its = np.zeros(B, np.int64)
             av = Av if Av is not None else np.zeros((B, 0))
+            y0 = np.zeros((B, 0)) if qp.initial_dual is None else np.ascontiguousarray(
+                item(np.asarray(qp.initial_dual, float), qp.num_constraints))
+            dual = np.zeros((B, qp.num_constraints))
             # A's row pointers and column indices unsigned: numba then indexes with them
             # without the negative-index wraparound, which costs a shift, a mask and an add
             # per sparse read (the same answers, bit for bit)
             indptr, cols = pat.indptr.astype(np.uint64), pat.cols.astype(np.uint64)
             with kernel_threads(cfg.threads), np.errstate(all="ignore"):
-                solve_batch(todo.astype(np.int64), q, l, u, av, x, C, H, Pb, Lb, pat.p_bandwidth,
-                            indptr, cols, pat.const, pat.slot, cfg.tol_feas,
+                solve_batch(todo.astype(np.int64), q, l, u, av, y0, x, dual, C, H, Pb, Lb,
+                            pat.p_bandwidth, indptr, cols, pat.const, pat.slot, cfg.tol_feas,
                             cfg.tol_dual, cfg.dependence, cfg.max_iter, cfg.max_active, code,
                             its)
             iters[todo] = its[todo]
@@ -177,5 +195,6 @@ class ActiveSetBackend(FallbackQPBackend):
         if len(retry) and cfg.retry_failed and self._fallback_backend() is not None:
             # the items the active set did not verify go to the fallback backend
             resolved = self._resolve_items(qp, retry, batch, cfg, x, statuses, iters)
+        extras = {} if dual is None else {"dual": dual.reshape(batch + (qp.num_constraints,))}
         return qp_result(qp, x, statuses, iters, todo, batch, t0, self.name,
-                         resolved=dict(resolved), shared_h=shared)
+                         resolved=dict(resolved), shared_h=shared, **extras)

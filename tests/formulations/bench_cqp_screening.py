@@ -33,13 +33,13 @@ from mps_opt.sim.loop import Simulator
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _function(rev: str, path: str, start: str, end: str, module) -> object:
+def _function(rev: str, path: str, start: str, end: str, module, **names) -> object:
     """The function whose source runs from ``start`` to ``end`` in ``path`` at ``rev``,
-    compiled in a copy of ``module``'s namespace."""
+    compiled in a copy of ``module``'s namespace (``names`` replacing some of it)."""
     src = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=REPO, check=True,
                          capture_output=True, text=True).stdout
     body = textwrap.dedent(src[src.index(start):src.index(end)])
-    ns = dict(vars(module))
+    ns = {**vars(module), **names}
     exec(body, ns)  # noqa: S102 - the project's own earlier source
     return ns[start.split("(")[0].split()[-1]]
 
@@ -47,7 +47,9 @@ def _function(rev: str, path: str, start: str, end: str, module) -> object:
 def main(K: int = 2, repeats: int = 3, rev: str = "e01048b^") -> None:
     scenario = next(iter_scenarios(str(BUNDLED_SCENARIO)))
     old_screened = _function(rev, "mps_opt/formulations/constrained_qp.py",
-                             "def _solve_screened(", "def batch_weights(", cqp)
+                             "def _solve_screened(", "def batch_weights(", cqp,
+                             # it took the iteration count alone (no multipliers)
+                             _solve_chunks=lambda *a: cqp._solve_chunks(*a)[0])
     old_planes = _function(rev, "mps_opt/map/road_edges.py",
                            "    def half_planes(self, points: np.ndarray):",
                            "def _dense_tree(grid: RoadEdgeGrid):", road_edges)
@@ -57,9 +59,12 @@ def main(K: int = 2, repeats: int = 3, rev: str = "e01048b^") -> None:
 
     unsigned = kernel.solve_batch
 
+    names = kernel._solve_batch.py_func.__code__.co_varnames
+    ip, ic = names.index("indptr"), names.index("cols")
+
     def signed(*args):  # A's row pointers and columns as int64, as before
         args = list(args)
-        args[11], args[12] = args[11].astype(np.int64), args[12].astype(np.int64)
+        args[ip], args[ic] = args[ip].astype(np.int64), args[ic].astype(np.int64)
         unsigned(*args)
 
     def simulator(formulation):

@@ -40,16 +40,20 @@ def main(K: int = 2, repeats: int = 3) -> None:
     print(f"{len(captured)} kernel launches, "
           f"{sum(len(a[0]) for a in captured)} QPs", flush=True)
 
+    names = kernel._solve_batch.py_func.__code__.co_varnames
+    at = {k: names.index(k) for k in ("indptr", "cols", "H", "x", "status", "iters")}
+
     def run(dtype):
         seconds = {True: 0.0, False: 0.0}
         out = []
         for args in captured:
             a = [np.copy(x) if isinstance(x, np.ndarray) else x for x in args]
-            a[11], a[12] = a[11].astype(dtype), a[12].astype(dtype)
+            for k in ("indptr", "cols"):
+                a[at[k]] = a[at[k]].astype(dtype)
             t0 = time.perf_counter()
             kernel._solve_batch(*a)
-            seconds[a[7].size > 0] += time.perf_counter() - t0
-            out.append((a[5], a[20], a[21]))
+            seconds[a[at["H"]].size > 0] += time.perf_counter() - t0
+            out.append((a[at["x"]], a[at["status"]], a[at["iters"]]))
         return seconds, out
 
     run(np.uint64), run(np.int64)  # compiled (or loaded from the cache) before timing

@@ -5,6 +5,8 @@ re-solves counted."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -241,10 +243,13 @@ def test_unsigned_sparse_indices_change_no_bit(real_case, monkeypatch):
     launched = kernel.solve_batch
     dtypes = []
 
+    names = kernel._solve_batch.py_func.__code__.co_varnames
+    ip, ic = names.index("indptr"), names.index("cols")
+
     def signed(*args):
         args = list(args)
-        dtypes.append((args[11].dtype, args[12].dtype))
-        args[11], args[12] = args[11].astype(np.int64), args[12].astype(np.int64)
+        dtypes.append((args[ip].dtype, args[ic].dtype))
+        args[ip], args[ic] = args[ip].astype(np.int64), args[ic].astype(np.int64)
         launched(*args)
 
     monkeypatch.setattr(kernel, "solve_batch", signed)
@@ -285,3 +290,134 @@ def test_shared_a_batches_use_h_and_agree_with_the_sparse_steps(real_case):
     a, b, c = (np.asarray(r.solution) for r in (with_h, without, ref))
     assert np.abs(a - b).max() < 1e-8
     assert relative_deviation(a, c, cur[idx]) < TOL
+
+
+def _screened_items(real_case):
+    """(flat limits, current [B, 4], anchors, goals, idx): the trajectories of the real
+    case whose unconstrained optimum breaks an acceleration limit."""
+    hist, batch, smooth = real_case
+    K, J, N, F = batch.shape
+    from mps_opt.formulations.constrained_qp import trajectory_limits
+
+    args = trajectory_limits(ConstrainedQPConfig(), batch, hist, hist.scenario)
+    X0 = np.asarray(smooth, np.float64).reshape(-1, F, 4)
+    cur = np.broadcast_to(batch.current[:, None], (K, J, N, 4)).reshape(-1, 4)
+    flat = {k: v.reshape((-1,) + v.shape[3:]) for k, v in args.items()}
+    v = violations(X0, cur, dt=batch.dt, **flat)
+    idx = np.flatnonzero(v["acceleration"] > 1e-6)
+    return flat, cur, np.asarray(batch.anchors, float).reshape(-1, F, 2), \
+        np.asarray(batch.goals, float).reshape(-1, 2), idx
+
+
+def _stationarity(qp, x, y):
+    """[B] ||P x + q + A'y||_inf of each item (A with its per-item values)."""
+    B = qp.batch_shape[0]
+    out = np.empty(B)
+    for b in range(B):
+        A = qp.A.copy()
+        if qp.A_values is not None:
+            A.data = np.asarray(qp.A_values[b], float)
+        out[b] = np.abs(qp.P @ x[b] + qp.q[b] + A.T @ y[b]).max()
+    return out
+
+
+def test_dual_warm_start_from_a_relaxation_reaches_the_same_optimum_in_fewer_steps(real_case):
+    # the multipliers of the acceleration-only relaxation start the QP with the road-edge
+    # rows added at the relaxation's active set (a valid point of the dual method: the
+    # same P, q and rows); the optimum is the cold start's, found in fewer steps. The
+    # reported multipliers (OSQP's sign) satisfy the KKT conditions.
+    from mps_opt.formulations.constrained_qp import batch_weights
+
+    flat, cur, anchors, goals, idx = _screened_items(real_case)
+    assert len(idx) > 5
+
+    def qp_of(families, **kw):
+        return constrained_smoothing_qp(anchors[idx], goals[idx], cur[idx].astype(float),
+                                        batch_weights(ConstrainedQPConfig()),
+                                        families=families, **{k: a[idx] for k, a in flat.items()})
+
+    relaxed = qp_of(("acceleration",))
+    full = qp_of(("acceleration", "road_edge"))
+    backend = _as(retry_failed=False)
+    r = backend.solve(relaxed)
+    y_rel = np.asarray(r.extras["dual"])
+    assert r.extras["status_counts"] == {"optimal": len(idx)}
+    x_rel = np.asarray(r.extras["x"])
+    assert _stationarity(relaxed, x_rel, y_rel).max() < 1e-6
+    assert (y_rel >= 0).all() and (y_rel > 0).any()  # upper sides only (l = -inf)
+    Ax = np.stack([relaxed.A @ x for x in x_rel])
+    assert np.abs(Ax - relaxed.u)[y_rel > 0].max() < 1e-8  # complementarity
+    F = anchors.shape[1]
+    y0 = np.concatenate([y_rel, np.zeros((len(idx), F))], 1)  # road rows: none yet
+    cold = backend.solve(full)
+    warm = backend.solve(dataclasses.replace(full, initial_dual=y0))
+    for res in (cold, warm):
+        assert res.extras["status_counts"] == {"optimal": len(idx)}
+    assert np.abs(np.asarray(warm.solution) - np.asarray(cold.solution)).max() < 1e-6
+    assert warm.extras["mean_iterations"] < 0.5 * cold.extras["mean_iterations"]
+    yw = np.asarray(warm.extras["dual"])
+    assert _stationarity(full, np.asarray(warm.extras["x"]), yw).max() < 1e-6
+    assert (yw[:, -F:] <= 0).all()  # road rows: lower sides (u = inf)
+    # the warm start of the same QP's own answer: no step at all
+    again = backend.solve(dataclasses.replace(full, initial_dual=yw))
+    assert again.extras["mean_iterations"] == 0
+    assert np.abs(np.asarray(again.solution) - np.asarray(warm.solution)).max() < 1e-9
+
+
+def test_any_dual_warm_start_gives_the_cold_optimum(real_case):
+    # multipliers that are not a relaxation's answer (random rows and signs) either start
+    # from the set's own equality-constrained multipliers, where those are >= 0, or cold:
+    # the optimum is the same either way
+    from mps_opt.formulations.constrained_qp import batch_weights
+
+    flat, cur, anchors, goals, idx = _screened_items(real_case)
+    qp = constrained_smoothing_qp(anchors[idx], goals[idx], cur[idx].astype(float),
+                                  batch_weights(ConstrainedQPConfig()),
+                                  families=("acceleration", "road_edge"),
+                                  **{k: a[idx] for k, a in flat.items()})
+    rng = np.random.default_rng(0)
+    backend = _as(retry_failed=False)
+    cold = backend.solve(qp)
+    for share in (0.01, 0.2):
+        y0 = rng.choice([-1.0, 1.0], size=(len(idx), qp.num_constraints)) \
+            * (rng.random((len(idx), qp.num_constraints)) < share)
+        res = backend.solve(dataclasses.replace(qp, initial_dual=y0))
+        assert res.extras["status_counts"] == {"optimal": len(idx)}
+        assert np.abs(np.asarray(res.solution) - np.asarray(cold.solution)).max() < 1e-6
+    # items the active set does not finish go to the fallback with their own warm start
+    # rows (the sub-problem cuts initial_dual with the other per-item arrays)
+    res = _as(max_iter=3).solve(dataclasses.replace(qp, initial_dual=y0))
+    assert sum(res.extras["resolved"].values()) > 0
+    assert res.extras["status_counts"] == {"optimal": len(idx)}
+    assert relative_deviation(res.solution, cold.solution, cur[idx]) < TOL  # clarabel's
+
+
+def test_re_solves_start_from_the_relaxation_duals(real_case):
+    # constrained_qp's re-solves (a family added where the relaxation broke it) take the
+    # relaxation's multipliers as their initial_dual: fewer active-set steps, the same
+    # optima and statuses as cold re-solves (warm_duals off)
+    hist, batch, smooth = real_case
+    backend = _as(retry_failed=False)
+
+    def run(warm):
+        calls = []
+
+        class Recording:
+            def solve(self, qp):
+                res = backend.solve(qp)
+                calls.append((qp.initial_dual is not None,
+                              res.extras["mean_iterations"] * qp.batch_shape[0]))
+                return res
+
+        out = solve_constrained(ConstrainedQPConfig(warm_duals=warm), Recording(), batch,
+                                hist, smooth)
+        return out, calls
+
+    (a, ca, fa, _, na), warm = run(True)
+    (b, cb, fb, _, nb), cold = run(False)
+    assert any(w for w, _ in warm) and not any(w for w, _ in cold)
+    assert len(warm) == len(cold) and na == nb and ca == cb and fa == fb == 0
+    re_warm = sum(s for w, s in warm if w)
+    re_cold = sum(s for (w, _), (_, s) in zip(warm, cold) if w)
+    assert re_warm < 0.5 * re_cold
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)

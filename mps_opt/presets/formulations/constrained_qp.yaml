@@ -33,4 +33,6 @@ road_edge:
 screen: true         # QP only where the unconstrained optimum violates a limit
 screen_families: true  # first only the violated row families (exact: re-solved with a dropped
                        # family added where it binds)
+warm_duals: true     # a re-solve starts from its relaxation's row multipliers (active_set:
+                     # at the relaxation's active set; the same optima)
 tolerance: 1.0e-6
