@@ -251,7 +251,8 @@ def _solve_item(q, l, u, av, y0, x, dual, C, H, Pb, Lb, p, indptr, cols, const, 
     row O(|W|^2 + |W| nnz(g) + nnz(g_p) n + n p + nnz(A))."""
     n = len(q)
     m = len(indptr) - 1
-    a = _item_values(const, slot, av)
+    # A's values: the shared ones as they are where no entry varies by item (no copy)
+    a = const if len(av) == 0 else _item_values(const, slot, av)
     tolp = tol_feas * _bound_scale(l, u)
     Ax = np.empty(m)
     dinv = np.empty(n)
