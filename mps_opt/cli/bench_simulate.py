@@ -5,6 +5,7 @@ in one process, in turn, and reports each one's time as a ratio to the first."""
 from __future__ import annotations
 
 import json
+import sys
 import time
 
 
@@ -54,6 +55,7 @@ def run(args) -> int:
     for f in scenario_files(args.paths or [str(BUNDLED_SCENARIO)]):
         for scenario in iter_scenarios(f):
             first = None
+            rows_before = len(rows)
             for config, sim in sims:
                 t0, c0 = time.perf_counter(), cpu_seconds()
                 _, stats = sim.run(scenario)
@@ -69,8 +71,15 @@ def run(args) -> int:
                        "formulation": config.formulation["name"], "solver": config.solver["name"],
                        "proposal": config.proposal.name,
                        "rollouts": config.sim.rollouts, "candidates": config.sim.candidates,
-                       "fallbacks": stats.fallbacks}
+                       "fallbacks": stats.fallbacks, "errors": len(stats.errors)}
                 rows.append(row)
+                if stats.errors:
+                    # a replan whose formulation raised kept its anchors: that run's time
+                    # is not the time of a full run (and is often less)
+                    print(f"warning: {names[len(rows) - 1 - rows_before]} on "
+                          f"{scenario.scenario_id}: {len(stats.errors)} replan(s) failed and "
+                          f"kept their anchors; first: {stats.errors[0]}", file=sys.stderr,
+                          flush=True)
                 if args.json:
                     print(json.dumps(row), flush=True)
     if not args.json:

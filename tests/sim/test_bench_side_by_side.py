@@ -30,3 +30,20 @@ def test_bench_simulate_entries_pick_their_solver():
     rows = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
     assert [(r["formulation"], r["proposal"], r["solver"]) for r in rows] == [
         ("constrained_qp", "idm", "clarabel"), ("constrained_qp", "idm", "active_set")]
+
+
+def test_bench_simulate_warns_where_a_replan_failed(tmp_path):
+    # a run whose formulation raised at some replans is not a full run's time (it kept
+    # the anchors there, and looks fast): the row counts its errors and a warning names
+    # the entry (the runs still complete)
+    solver = tmp_path / "raising.yaml"
+    solver.write_text("name: faulty\ninner: closed_form\nfraction: 1.0\nmode: raise\n")
+    out = subprocess.run([sys.executable, "-m", "mps_opt", "bench", "simulate", str(SCENE),
+                          "--formulation", f"two_step+lane_graph,two_step+lane_graph@{solver}",
+                          "--rollouts", "1", "--candidates", "4", "--json"],
+                         capture_output=True, text=True, check=True)
+    rows = [json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert rows[0]["errors"] == 0 and rows[1]["errors"] > 0
+    assert "warning: two_step+lane_graph@faulty on " in out.stderr
+    assert "replan(s) failed" in out.stderr and "InjectedFault" in out.stderr
+    assert "warning: two_step+lane_graph@closed_form" not in out.stderr
