@@ -361,7 +361,8 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
             fams = [f for i, f in enumerate(FAMILIES) if code >> i & 1]
             rows = family_rows(F, S, fams)
             its, d = _solve_chunks(backend, build, items, fams, sol, st, resolved,
-                                   None if duals is None else duals[items[:, None], rows])
+                                   None if duals is None else duals[items[:, None], rows],
+                                   want_duals=cfg.warm_duals and code != full)
             iterations = max(iterations, its)
             solved.append((items, rows, d))
         todo = todo[codes != full]  # solved with every row: done
@@ -467,14 +468,14 @@ def _status_codes(statuses) -> tuple[np.ndarray, list[SolveStatus]]:
     return codes, [SolveStatus(s) for s in index]
 
 
-def _solve_chunks(backend, build, items, families, sol, st, resolved,
-                  initial_dual=None) -> tuple[int, np.ndarray | None]:
+def _solve_chunks(backend, build, items, families, sol, st, resolved, initial_dual=None,
+                  want_duals: bool = False) -> tuple[int, np.ndarray | None]:
     """Solve the QPs of ``items`` with the rows of ``families`` into sol [B, F, 4] and
     st [B] (in place; the backends' re-solves added to ``resolved``), QP_CHUNK
     trajectories per backend call; returns (the largest iteration count, the row
-    multipliers [len(items), m] of the answers in OSQP's sign where the backend reports
-    them (its ``extras["dual"]``), else None). ``initial_dual`` [len(items), m]: the QPs'
-    dual warm start (0: none). Chunks keep the
+    multipliers [len(items), m] of the answers in OSQP's sign if ``want_duals`` and the
+    backend reports them (its ``extras["dual"]``), else None). ``initial_dual``
+    [len(items), m]: the QPs' dual warm start (0: none). Chunks keep the
     batch's arrays (A's per-item values: ~32 KB per trajectory with the road-edge rows)
     small enough to be reused by the allocator instead of being mapped afresh per call:
     on the bundled scene at K = 32, peak memory 2.17 -> 1.70 GB. The optima do not
@@ -494,8 +495,9 @@ def _solve_chunks(backend, build, items, families, sol, st, resolved,
         sol[part] = np.asarray(res.solution)
         st[part] = list(np.asarray(res.statuses).reshape(-1))
         iterations = max(iterations, res.iterations)
-        d = res.extras.get("dual")
-        duals.append(None if d is None else np.asarray(d).reshape(len(part), -1))
-    if not duals or any(d is None for d in duals):
+        if want_duals:
+            d = res.extras.get("dual")
+            duals.append(None if d is None else np.asarray(d).reshape(len(part), -1))
+    if not want_duals or not duals or any(d is None for d in duals):
         return iterations, None
     return iterations, duals[0] if len(duals) == 1 else np.concatenate(duals)
