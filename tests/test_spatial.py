@@ -153,7 +153,10 @@ def test_far_map_runs_in_bounded_memory(tmp_path):
         ro, stats = Simulator(cfg).run(sc)
         assert "exception" not in stats.status_counts, stats.status_counts
         m = compute_metrics(sc, ro, "2024")
-        print("maxrss_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        # VmHWM is this process's own peak: ru_maxrss would also count the parent's,
+        # which the kernel carries over the exec of a vforked child (pytest's peak)
+        peak = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")]
+        print("maxrss_kb", peak[0].split()[1])
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          cwd=REPO, timeout=600)
