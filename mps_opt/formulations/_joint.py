@@ -23,7 +23,7 @@ from mps_opt.map.road_edges import road_edge_grid
 from mps_opt.formulations.base import Refinement
 from mps_opt.formulations.selection import softmin_draw
 from mps_opt.formulations.two_step import (TwoStep, TwoStepConfig, empty_refinement,
-                                           selected_world, unusable_candidates)
+                                           frame_to_world, unusable_candidates)
 from mps_opt.problems import SolveStatus
 from mps_opt.scene import STEP_SECONDS
 
@@ -158,7 +158,12 @@ def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
     fallbacks = 0
     iterations = []
     infos = []
-    refined = states.copy()
+    kk = np.repeat(np.arange(K), M)
+    jj = top.reshape(-1)
+    # the refined candidates' states, [K M, N, F, 4]: a copy of these only, not of every
+    # candidate's (two copies of [K, J, N, F, 4] cost ~0.1 s a replan at K = 32)
+    sub_states = states[kk, jj]
+    slot = {(int(k), int(j)): s for s, (k, j) in enumerate(zip(kk, jj))}
     work = [(k, int(j)) for k in range(K) for j in top[k]]
     skipped = [(k, j) for k, j in work if not np.isfinite(E0[k, j])]
     if skipped:
@@ -178,14 +183,12 @@ def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
         infos.append(info)
         if info.get("fallback", False):
             fallbacks += 1
-        refined[k, j] = X
+        sub_states[slot[(k, j)]] = X
     t2 = time.perf_counter()
-    kk = np.repeat(np.arange(K), M)
-    jj = top.reshape(-1)
     sub = dataclasses.replace(batch, anchors=batch.anchors[kk, jj].reshape(K, M, N, F, 2),
                               goals=batch.goals[kk, jj].reshape(K, M, N, 2),
                               usable=batch.usable[kk, jj].reshape(K, M, N))
-    sub_states = refined[kk, jj].reshape(K, M, N, F, 4)
+    sub_states = sub_states.reshape(K, M, N, F, 4)
     sub_totals, _ = two.scorer.energies(sub_states, sub, history.scenario)
     E = np.full((K, J), np.inf)
     fe = {name: np.array(v, dtype=np.float64) for name, v in totals.items()}
@@ -194,7 +197,13 @@ def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
     for name, v in sub_totals.items():
         fe[name][kk, jj] = v.reshape(-1)
     chosen, _ = softmin_draw(E, cfg.temperature, rng)
-    traj = selected_world(refined.astype(np.float32), chosen, batch)
+    # the chosen states (its refined ones where it was refined), rounded to float32 as
+    # every formulation's are
+    pick = states[np.arange(K), chosen]
+    refined_pick = top == chosen[:, None]  # [K, M]
+    hit = refined_pick.any(1)
+    pick[hit] = sub_states[hit, refined_pick[hit].argmax(1)]
+    traj = frame_to_world(pick.astype(np.float32), batch)
     t3 = time.perf_counter()
     return Refinement(traj, chosen, E, fe, dict(counts), batch.fallbacks + fallbacks,
                       {"two_step": t1 - t0, "joint": t2 - t1, "select": t3 - t2},
