@@ -129,6 +129,8 @@ def test_far_vertex_segments_are_not_resampled():
     assert np.allclose(grid.end[seg], vertex) or np.allclose(grid.start[seg], vertex)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"),
+                    reason="reads the child's peak memory from /proc/self/status")
 def test_far_map_runs_in_bounded_memory(tmp_path):
     """The whole pipeline (loading, all four indexes, a short closed loop, the offroad
     metric) on a map spanning 4000 km peaks far below the dense grid's gigabytes."""
