@@ -163,12 +163,10 @@ def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
     # the refined candidates' states, [K M, N, F, 4]: a copy of these only, not of every
     # candidate's (two copies of [K, J, N, F, 4] cost ~0.1 s a replan at K = 32)
     sub_states = states[kk, jj]
-    slot = {(int(k), int(j)): s for s, (k, j) in enumerate(zip(kk, jj))}
-    work = [(k, int(j)) for k in range(K) for j in top[k]]
-    skipped = [(k, j) for k, j in work if not np.isfinite(E0[k, j])]
-    if skipped:
-        counts[SolveStatus.SKIPPED.value] += len(skipped)
-    work = [(k, j) for k, j in work if np.isfinite(E0[k, j])]
+    slots = np.flatnonzero(np.isfinite(E0[kk, jj]))  # the refined ones' rows of sub_states
+    if len(slots) < K * M:
+        counts[SolveStatus.SKIPPED.value] += K * M - len(slots)
+    work = [(int(kk[s]), int(jj[s])) for s in slots]
     # the candidates are independent problems, each refined whole by one worker: the
     # answers do not depend on the workers (CandidateWorkersConfig)
     if setup is not None:
@@ -177,13 +175,13 @@ def refine_jointly(formulation, history, proposals, rng, refine_one, setup=None,
                          warm)
     if settle is not None:
         outs = settle(batch, work, states, outs)
-    for (k, j), (X, status, its, info) in zip(work, outs):  # in the order of the work
+    for s, (X, status, its, info) in zip(slots, outs):  # in the order of the work
         counts[SolveStatus(status).value] += 1
         iterations.append(its)
         infos.append(info)
         if info.get("fallback", False):
             fallbacks += 1
-        sub_states[slot[(k, j)]] = X
+        sub_states[s] = X
     t2 = time.perf_counter()
     sub = dataclasses.replace(batch, anchors=batch.anchors[kk, jj].reshape(K, M, N, F, 2),
                               goals=batch.goals[kk, jj].reshape(K, M, N, 2),
