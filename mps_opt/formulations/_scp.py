@@ -61,6 +61,7 @@ from pydantic import Field
 
 from mps_opt.kinematics import heading_from_velocity
 from mps_opt.formulations._boxes import dot2, half_extent, separation
+from mps_opt.formulations._pair_kernel import call, near_pairs
 from mps_opt.formulations.base import _Strict
 from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
 from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
@@ -168,14 +169,39 @@ def _pair_need(i, j, t, scene: CandidateScene, s: SCPSettings) -> np.ndarray:
 
 
 def _pairs(X, H, scene: CandidateScene, reach: float):
-    """(i, j, t, sep, axis) of present pairs within ``reach`` of touching."""
+    """(i, j, t, sep, axis, ext_i, ext_j) of present pairs (i < j) and steps within
+    ``reach`` of touching (centres within the half diagonals plus the reach), in the
+    order (i, j, t): the box separation (m), its axis [P, 2] (from j to i) and the
+    boxes' half extents along it (m). One compiled pass (:mod:`._pair_kernel`), the same
+    to the bit as :func:`_pairs_numpy`."""
+    D = scene.disc
+    use_disc = D is not None
+    return call(near_pairs, X[..., :2], np.cos(H), np.sin(H), scene.length, scene.width,
+                0.5 * np.hypot(scene.length, scene.width),
+                D if use_disc else np.zeros((1, 1), bool), use_disc, scene.present,
+                float(reach))
+
+
+def warm_pairs(scene: CandidateScene) -> None:
+    """Load :func:`_pairs`'s compiled pass for the array types of ``scene`` (with and
+    without discs) in this process: scp's candidate workers are forked per replan, and a
+    worker that loaded it itself would pay numba's cache load (~0.1-0.3 s) every time."""
+    N = len(scene.present)
+    X = np.zeros((N, 1, 4))
+    for disc in (None, np.zeros((N, 1), bool)):
+        _pairs(X, np.zeros((N, 1)), dataclasses.replace(scene, disc=disc), 0.0)
+
+
+def _pairs_numpy(X, H, scene: CandidateScene, reach: float):
+    """:func:`_pairs` by numpy array operations: the reference of its compiled pass (a test
+    checks that the two agree to the bit)."""
     N, F = H.shape
     iu, ju = np.triu_indices(N, 1)
     keep = scene.present[iu] & scene.present[ju]
     iu, ju = iu[keep], ju[keep]
     if len(iu) == 0:
         e = np.zeros(0, np.int64)
-        return e, e, e, np.zeros(0), np.zeros((0, 2))
+        return e, e, e, np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
     diag = 0.5 * np.hypot(scene.length, scene.width)
     # pairs whose position boxes over the horizon, grown by the reach, do not meet are
     # never near: most pairs of a scene, left out before the per-step test (which keeps
@@ -196,7 +222,11 @@ def _pairs(X, H, scene: CandidateScene, reach: float):
     sep, axis = separation(X[i, t, :2], X[j, t, :2], H[i, t], H[j, t], scene.length[i],
                            scene.width[i], scene.length[j], scene.width[j],
                            None if D is None else D[i, t], None if D is None else D[j, t])
-    return i, j, t, sep, axis
+    ext_i = half_extent(axis, H[i, t], scene.length[i], scene.width[i],
+                        None if D is None else D[i, t])
+    ext_j = half_extent(axis, H[j, t], scene.length[j], scene.width[j],
+                        None if D is None else D[j, t])
+    return i, j, t, sep, axis, ext_i, ext_j
 
 
 def _slow(X, s) -> np.ndarray:
@@ -248,7 +278,7 @@ def _smooth_energy(X, scene, weights):
 def merit(X, scene: CandidateScene, weights: SmoothingWeights, s: SCPSettings):
     """(merit, total violation (m)) of states X [N, F, 4]."""
     H = _headings(X, scene, scene.min_speed)
-    i, j, t, sep, _ = _pairs(X, H, scene, s.collision_margin)
+    i, j, t, sep = _pairs(X, H, scene, s.collision_margin)[:4]
     v_pair = np.maximum(_pair_need(i, j, t, scene, s) - sep, 0.0).sum()
     ri, _, _, _, box = _road(X, H, scene)
     v_road = np.clip(scene.road_need[ri] - box, 0.0, s.road_cap).sum()
@@ -262,10 +292,11 @@ def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
     region (the separation changes by at most 2 * radius, a box clearance by radius)."""
     H = _headings(X, scene, scene.min_speed)
     reach = s.collision_margin + s.pair_reach * radius
-    pi, pj, pt, psep, paxis = _pairs(X, H, scene, reach)
+    pi, pj, pt, psep, paxis, hi_, hj_ = _pairs(X, H, scene, reach)
     need = _pair_need(pi, pj, pt, scene, s)
     keep = psep < need + s.pair_reach * radius
     pi, pj, pt, paxis, need = pi[keep], pj[keep], pt[keep], paxis[keep], need[keep]
+    hi_, hj_ = hi_[keep], hj_[keep]
     ri, rt, rn, rc, rbox = _road(X, H, scene)
     # rows where the violation can appear within the trust region and is below the cap
     # (a capped hinge is not convex; the rows left out keep their violation at X as a
@@ -275,10 +306,6 @@ def _rows(X, scene: CandidateScene, s: SCPSettings, radius: float):
     excluded = float(np.clip(viol[~keep], 0.0, s.road_cap).sum())
     ri, rt, rn, rc = ri[keep], rt[keep], rn[keep], rc[keep]
     D = scene.disc
-    hi_ = half_extent(paxis, H[pi, pt], scene.length[pi], scene.width[pi],
-                      None if D is None else D[pi, pt])
-    hj_ = half_extent(paxis, H[pj, pt], scene.length[pj], scene.width[pj],
-                      None if D is None else D[pj, pt])
     rh = half_extent(rn, H[ri, rt], scene.length[ri], scene.width[ri],
                      None if D is None else D[ri, rt])
     return (pi, pj, pt, paxis, hi_ + hj_ + need), (ri, rt, rn, rc, rh), excluded

@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import Field
 
 from mps_opt.formulations._joint import overlapping_now, refine_jointly, road_setup, two_step_for
-from mps_opt.formulations._scp import CandidateScene, SCPSettings, scp_candidate
+from mps_opt.formulations._scp import CandidateScene, SCPSettings, scp_candidate, warm_pairs
 from mps_opt.formulations.base import CandidateWorkersConfig, FormulationConfig, SolverSlot
 from mps_opt.problems import ProblemClass
 from mps_opt.scene import STEP_SECONDS
@@ -73,15 +73,20 @@ class SCP:
                                        c.road_radius, c.road_grid_cell)
             for k in sorted({k for k, _ in work}):
                 cache[k] = overlapping_now(batch, k)
+            if work:  # the compiled pair pass, loaded once here, not in every worker
+                warm_pairs(scene_of(batch, *work[0]))
 
-        def one(batch, X0, k, j):
+        def scene_of(batch, k, j):
             grid, kept, need = cache["road"]
-            scene = CandidateScene(
+            return CandidateScene(
                 anchors=np.asarray(batch.anchors[k, j], np.float64),
                 goals=np.asarray(batch.goals[k, j], np.float64), current=batch.current[k],
                 heading0=batch.heading0[k], present=batch.present[k], length=batch.length,
                 width=batch.width, road_kept=kept[k], road_need=need[k], grid=grid,
                 origin=batch.origin, min_speed=c.field.min_speed, overlapping=cache[k])
+
+        def one(batch, X0, k, j):
+            scene = scene_of(batch, k, j)
             out = scp_candidate(X0, scene, weights, c, self.backend,
                                 self._qp_options)
             info = {"iterations": out.iterations, "accepted": out.accepted,
