@@ -104,6 +104,19 @@ class SolveResult:
         return dataclasses.replace(self, **changes)
 
 
+def _float_csc(M):
+    """M as a float64 CSC matrix with sorted indices: M itself where it is one already
+    (a caller that builds many QPs on one cached matrix keeps that object, and backends
+    may cache what they derive from it), else a CSC copy."""
+    import scipy.sparse as sp
+
+    if isinstance(M, sp.csc_matrix) and M.dtype == np.float64 and M.has_sorted_indices:
+        return M
+    M = sp.csc_matrix(M, dtype=np.float64)
+    M.sort_indices()
+    return M
+
+
 @dataclass(frozen=True)
 class QuadraticProgram:
     """A convex QP ``minimize 0.5 x'Px + q'x  subject to  l <= Ax <= u``, batched.
@@ -150,12 +163,7 @@ class QuadraticProgram:
     problem_class = ProblemClass.QP
 
     def __post_init__(self):
-        import scipy.sparse as sp
-
-        P = sp.csc_matrix(self.P, dtype=np.float64)
-        A = sp.csc_matrix(self.A, dtype=np.float64)
-        P.sort_indices()
-        A.sort_indices()
+        P, A = _float_csc(self.P), _float_csc(self.A)
         n = P.shape[0]
         if P.shape != (n, n) or A.shape[1] != n:
             raise ValueError(f"QuadraticProgram: P {P.shape} and A {A.shape} do not match")

@@ -113,7 +113,7 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
             iters[b] = it
 
     threads = max(1, min(int(threads), len(todo)))
-    chunks = np.array_split(todo, threads) if len(todo) else []
+    chunks = [] if not len(todo) else [todo] if threads == 1 else np.array_split(todo, threads)
     if threads > 1:
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(run_chunk, chunks))
@@ -133,7 +133,8 @@ def qp_result(qp, x: np.ndarray, statuses, iters: np.ndarray, todo: np.ndarray,
     B, n = x.shape
     statuses = np.array([SolveStatus(s) for s in statuses] + [None], dtype=object)[:-1]
     extras = {"status_counts": dict(Counter(s.value for s in statuses)),
-              "mean_iterations": float(iters[todo].mean()) if len(todo) else 0.0, **extras}
+              "mean_iterations": float(iters[todo].sum()) / len(todo) if len(todo) else 0.0,
+              **extras}  # the mean (integer sums are exact), without numpy's mean
     solution = x.reshape(batch + (n,))
     if qp.variable_shape is not None:
         k = int(np.prod(qp.variable_shape))
