@@ -8,8 +8,8 @@ measured a first touch of a page costs more than the copy into it. Keeping the h
 (every block from the heap, where glibc would map the large ones; no trimming below 2 GB
 of free top; 64 MB padding per extension; glibc still maps where the heap cannot grow)
 makes the pages reusable: the default run on the bundled scene took 10-15% less wall
-time, constrained_qp about 5% (README, "Allocator"), at the same peak memory. Memory
-freed after the peak stays with the process until it ends.
+time, constrained_qp about 5% (experiments/results/benchmark_log.md, "Allocator"), at
+the same peak memory. Memory freed after the peak stays with the process until it ends.
 
 Skipped where the user set any ``MALLOC_*`` variable (their choice stands), with
 ``MPS_OPT_MALLOC=0``, and off glibc.

@@ -48,8 +48,8 @@ relaxed pass of ``constrained_qp``: acceleration rows only) and m <= ``shared_ro
 the batch shares ``H = A C A'`` [m, m] (computed once and kept for the next call with
 the same A and P): the entries of ``G_W C G_W'`` are H's, and A x after a step is
 ``A x0 - H_W lambda_W``, O(m |W|) in vector loops instead of a banded solve and a sparse
-product, which on these sizes are bound by latency (the README's benchmark section,
-"The compiled scorer, and every formulation side by side", has the measured effect). x
+product, which on these sizes are bound by latency (the benchmark log,
+experiments/results/benchmark_log.md, has the measured effect). x
 itself is formed once, exactly, for the KKT check. ``extras["shared_h"]`` says whether a batch used it.
 
 Not handled here (the whole call goes to the fallback, its backend reported as

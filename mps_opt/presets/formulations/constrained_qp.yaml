@@ -10,7 +10,7 @@ smoother: closed_form  # the unconstrained optimum that screens the QPs (run in 
 solver: active_set   # compiled dual active set, every answer KKT-verified (clarabel re-solves the
                      # rest). Full runs (mps-opt bench simulate --rollouts 2, lane_graph, bundled
                      # scene, one process): active_set 29.5 s, piqp 40.0 s, batched_ipm 41.0 s
-                     # (warm two_step 3.4 s); see README "Every formulation side by side"
+                     # (warm two_step 3.4 s); see experiments/results/benchmark_log.md
 limits:
   enabled: true
   speed:          # m/s; null = no limit
