@@ -95,10 +95,12 @@ def _set_up(solver, P, q, A, l, u, settings: dict) -> None:
     solver.settings = ext.OSQPSettings()
     ext.osqp_set_default_settings(solver.settings)
     solver.update_settings(**settings)  # before the solver exists: settings fields only
+    # float64 matrices go in as they are (``astype`` copied each one, and OSQP copies
+    # what it is given into its own workspace)
+    f64 = lambda M: M if M.dtype == np.float64 else M.astype(np.float64)  # noqa: E731
     solver._solver = solver.raises_error(
-        ext.OSQPSolver, ext.CSC(P.astype(np.float64)), q.astype(np.float64),
-        ext.CSC(A.astype(np.float64)), l.astype(np.float64), u.astype(np.float64), m, n,
-        solver.settings)
+        ext.OSQPSolver, ext.CSC(f64(P)), q.astype(np.float64), ext.CSC(f64(A)),
+        l.astype(np.float64), u.astype(np.float64), m, n, solver.settings)
 
 
 class _OsqpItemSolver:
