@@ -208,3 +208,30 @@ def test_a_batch_on_threads_reports_every_items_duals():
     for k in range(6):
         one = _fresh(dataclasses.replace(qp, q=qs[k]))
         np.testing.assert_allclose(batch.extras["dual"][k], one.extras["dual"], atol=1e-5)
+
+
+def test_osqp_set_up_copies_the_matrices_it_is_given():
+    # _set_up hands float64 P and A to OSQP without a copy of its own: that is safe only
+    # while OSQP copies them into its workspace, so a change to them after the set-up
+    # must leave the solves as they were
+    import osqp
+    import scipy.sparse as sp
+
+    from mps_opt.solvers.osqp_ import _algebra, _set_up
+
+    def set_up():
+        P = sp.csc_matrix(np.array([[4.0, 1.0], [0.0, 2.0]]))
+        A = sp.csc_matrix(np.array([[1.0, 1.0], [1.0, 0.0], [0.0, 1.0]]))
+        solver = osqp.OSQP(algebra=_algebra())
+        _set_up(solver, P, np.ones(2), A, np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.7, 0.7]),
+                dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9))
+        np.testing.assert_allclose(solver.solve(raise_error=False).x, [0.3, 0.7], atol=1e-6)
+        return solver, P, A
+
+    changed, P, A = set_up()
+    P.data[:] = 100.0
+    A.data[:] = 7.0
+    kept, _, _ = set_up()
+    # the second solves (warm started from the first) of both solvers agree to the bit
+    np.testing.assert_array_equal(changed.solve(raise_error=False).x,
+                                  kept.solve(raise_error=False).x)
