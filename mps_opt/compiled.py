@@ -5,7 +5,9 @@ The scorer's kernels (:mod:`mps_opt.factors._kernels`) and the solver kernels
 (:mod:`mps_opt.solvers._ipm_kernel`) share this module, so the rule holds across layers:
 numba's fallback threading layer (workqueue) must not run two parallel launches at once
 (a formulation may score in one thread while a backend solves in another), so every
-launch holds one process-wide lock; the kernels are parallel inside.
+launch holds one process-wide lock; the kernels are parallel inside. Serial kernels (scp's
+pair pass, which runs inside forked candidate workers) go through :func:`run_serial`,
+without the lock.
 """
 
 from __future__ import annotations
@@ -44,17 +46,29 @@ def kernel_threads(n: int):
         numba.set_num_threads(prev)
 
 
+def _call(kernel, args, **options):
+    """``kernel(*args)``; a cache file that cannot be read (cut by a concurrent writer, or
+    stale after an upgrade) is not fatal: the kernel is compiled afresh in this process,
+    without the cache, with the njit ``options``."""
+    fn = _UNCACHED.get(kernel, kernel)
+    try:
+        return fn(*args)
+    except (pickle.UnpicklingError, EOFError, OSError):
+        if fn is not kernel:
+            raise
+        fn = _UNCACHED[kernel] = numba.njit(**options)(kernel.py_func)
+        return fn(*args)
+
+
 def launch(kernel, args):
     """Run a cached ``numba.njit(parallel=True, cache=True)`` kernel, one launch at a
-    time. A cache file that cannot be read (cut by a concurrent writer, or stale after an
-    upgrade) is not fatal: the kernel is compiled afresh in this process, without the
-    cache."""
+    time (see :func:`_call` for an unreadable cache)."""
     with _LAUNCH:
-        fn = _UNCACHED.get(kernel, kernel)
-        try:
-            return fn(*args)
-        except (pickle.UnpicklingError, EOFError, OSError):
-            if fn is not kernel:
-                raise
-            fn = _UNCACHED[kernel] = numba.njit(parallel=True)(kernel.py_func)
-            return fn(*args)
+        return _call(kernel, args, parallel=True)
+
+
+def run_serial(kernel, args):
+    """Run a cached serial ``numba.njit(cache=True, nogil=True)`` kernel (no parallel
+    layer, so no launch lock: it may run in forked workers and in several threads at
+    once; see :func:`_call` for an unreadable cache)."""
+    return _call(kernel, args, nogil=True)

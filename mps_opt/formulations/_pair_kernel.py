@@ -8,7 +8,7 @@ for operation in the same order, so the results are the same to the bit; a test 
 this on real candidates. The cosines and sines of the headings come from numpy (numba's
 could differ from numpy's in the last bit). A merit and a linearization of a 50-agent
 candidate each call it once: the numpy path made some 80 small array operations a call
-(1.2 ms at 50 agents), this pass about a tenth of that.
+(1.0-1.1 ms at 50 agents), this pass takes 0.15-0.23 ms.
 """
 
 from __future__ import annotations
@@ -139,20 +139,3 @@ def near_pairs(xy, cos_h, sin_h, length, width, diag, disc, use_disc, present, r
             ext_i[n], ext_j[n] = bei, bej
             n += 1
     return oi, oj, ot, sep, axis, ext_i, ext_j
-
-
-def call(kernel, *args):
-    """``kernel(*args)``; a cache file that cannot be read (cut by a concurrent writer, or
-    stale after an upgrade) is not fatal: the kernel is compiled afresh without it."""
-    import pickle
-
-    try:
-        return kernel(*args)
-    except (pickle.UnpicklingError, EOFError, OSError):
-        fresh = _FRESH.get(kernel)
-        if fresh is None:
-            fresh = _FRESH[kernel] = numba.njit(nogil=True)(kernel.py_func)
-        return fresh(*args)
-
-
-_FRESH: dict = {}

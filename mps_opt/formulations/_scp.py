@@ -61,7 +61,8 @@ from pydantic import Field
 
 from mps_opt.kinematics import heading_from_velocity
 from mps_opt.formulations._boxes import dot2, half_extent, separation
-from mps_opt.formulations._pair_kernel import call, near_pairs
+from mps_opt.compiled import run_serial
+from mps_opt.formulations._pair_kernel import near_pairs
 from mps_opt.formulations.base import _Strict
 from mps_opt.lowering import smoothing_energy, smoothing_qp_matrices, smoothing_q, smoothing_rhs
 from mps_opt.problems import QuadraticProgram, SmoothingWeights, SolveStatus
@@ -176,16 +177,17 @@ def _pairs(X, H, scene: CandidateScene, reach: float):
     to the bit as :func:`_pairs_numpy`."""
     D = scene.disc
     use_disc = D is not None
-    return call(near_pairs, X[..., :2], np.cos(H), np.sin(H), scene.length, scene.width,
-                0.5 * np.hypot(scene.length, scene.width),
-                D if use_disc else np.zeros((1, 1), bool), use_disc, scene.present,
-                float(reach))
+    return run_serial(near_pairs, (X[..., :2], np.cos(H), np.sin(H), scene.length,
+                                   scene.width, 0.5 * np.hypot(scene.length, scene.width),
+                                   D if use_disc else np.zeros((1, 1), bool), use_disc,
+                                   scene.present, float(reach)))
 
 
 def warm_pairs(scene: CandidateScene) -> None:
     """Load :func:`_pairs`'s compiled pass for the array types of ``scene`` (with and
     without discs) in this process: scp's candidate workers are forked per replan, and a
-    worker that loaded it itself would pay numba's cache load (~0.1-0.3 s) every time."""
+    worker that loaded it itself would pay numba's cache load (13-21 ms measured) every
+    time."""
     N = len(scene.present)
     X = np.zeros((N, 1, 4))
     for disc in (None, np.zeros((N, 1), bool)):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mps_opt.kinematics import heading_from_velocity
 from mps_opt.factors.graph import prepare
@@ -49,12 +50,15 @@ def test_compiled_obstacle_energy_equals_reference(real_history, real_scenario):
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-4)
 
 
-def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch):
+@pytest.mark.parametrize("run, options", [("launch", {"parallel": True}),
+                                          ("run_serial", {"nogil": True})])
+def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch, run, options):
     import pickle
 
     from mps_opt import compiled
 
     calls = []
+    compiled_with = []
 
     class Broken:
         py_func = staticmethod(lambda out: out.__setitem__(0, 7.0))
@@ -64,11 +68,16 @@ def test_a_kernel_whose_cache_cannot_be_read_is_compiled_afresh(monkeypatch):
             raise pickle.UnpicklingError("pickle data was truncated")
 
     broken = Broken()
-    monkeypatch.setattr(compiled.numba, "njit", lambda **kw: (lambda f: f))
+
+    def njit(**kw):
+        compiled_with.append(kw)
+        return lambda f: f
+
+    monkeypatch.setattr(compiled.numba, "njit", njit)
     out = np.zeros(1)
-    compiled.launch(broken, (out,))
-    assert calls == [1] and out[0] == 7.0
-    compiled.launch(broken, (out,))  # the fresh copy is kept: no second failing call
+    getattr(compiled, run)(broken, (out,))
+    assert calls == [1] and out[0] == 7.0 and compiled_with == [options]
+    getattr(compiled, run)(broken, (out,))  # the fresh copy is kept: no second failing call
     assert calls == [1]
     compiled._UNCACHED.pop(broken)
 
