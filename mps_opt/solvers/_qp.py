@@ -113,13 +113,11 @@ def solve_qp_batched(qp: QuadraticProgram, make_solver: Callable[[], ItemSolver]
             iters[b] = it
 
     threads = max(1, min(int(threads), len(todo)))
-    chunks = [] if not len(todo) else [todo] if threads == 1 else np.array_split(todo, threads)
     if threads > 1:
         with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(run_chunk, chunks))
+            list(pool.map(run_chunk, np.array_split(todo, threads)))
     else:
-        for c in chunks:
-            run_chunk(c)
+        run_chunk(todo)  # returns at once where no item is to be solved
 
     extras = {"dual": duals[0].reshape(batch + (qp.num_constraints,))} if duals else {}
     return qp_result(qp, x, statuses, iters, todo, batch, start, backend, **extras)
