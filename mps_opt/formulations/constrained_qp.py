@@ -198,8 +198,7 @@ def solve_constrained(cfg: ConstrainedQPConfig, backend, batch: CandidateBatch,
     c = flat(cur, (4,)).astype(np.float64)
     present = flat(np.broadcast_to(batch.present[:, None], (K, J, N)), ())
     agent = flat(np.arange(N, dtype=np.float64), ())
-    rep, inverse = distinct_rows(np.concatenate([agent[:, None], c, anchors.reshape(-1, 2 * F),
-                                                 goals], 1))
+    rep, inverse = distinct_rows(agent[:, None], c, anchors.reshape(-1, 2 * F), goals)
     mult = np.bincount(inverse, minlength=len(rep))  # trajectories per distinct QP
     args = trajectory_limits(cfg, batch, history, history.scenario, rows=rep)
     if callable(smoothed):
@@ -269,38 +268,46 @@ def _expand_pass(src, inverse, out):
             out[b, r] = src[s, r]
 
 
-def distinct_rows(keys: np.ndarray):
-    """(rep [U] index of the first row of each distinct row of keys [B, D], inverse [B]
-    the distinct row of each row): rows are equal when their bytes are.
+def distinct_rows(*blocks: np.ndarray):
+    """(rep [U] index of the first row of each distinct row of the keys, inverse [B] the
+    distinct row of each row): the keys are the rows of the column blocks [B, D_i] side
+    by side (as if joined; without the copy, 130 MB per call at K = 32 on the bundled
+    scene); rows are equal when their bytes are.
 
     Rows are grouped by a 64-bit hash of their bytes; every row is then compared with
     its group's first row, and on a collision (never seen, but possible) the rows are
     sorted by their bytes instead."""
-    keys = np.ascontiguousarray(keys)
-    words = keys.view(np.uint64).reshape(len(keys), -1) if keys.dtype.itemsize == 8 else None
-    if words is not None and len(keys):
+    blocks = [np.ascontiguousarray(b).reshape(len(b), -1) for b in blocks]
+    B = len(blocks[0])
+    if B and all(b.dtype.itemsize == 8 for b in blocks):
+        words = [b.view(np.uint64) for b in blocks]
         h = _row_hash(words)
         _, rep, inverse = np.unique(h, return_index=True, return_inverse=True)
         inverse = inverse.reshape(-1)
-        if _rows_equal(words, rep[inverse]):
+        other = rep[inverse]
+        if all(_rows_equal(w, other) for w in words):
             return rep, inverse
+    keys = np.ascontiguousarray(np.concatenate(blocks, 1) if len(blocks) > 1 else blocks[0])
     view = keys.view(np.dtype((np.void, keys.dtype.itemsize * keys.shape[1]))).ravel()
     _, rep, inverse = np.unique(view, return_index=True, return_inverse=True)
     return rep, inverse.reshape(-1)
 
 
-def _row_hash(words: np.ndarray) -> np.ndarray:
-    """[B] uint64 hash of each row of words [B, D] (a multiply-xorshift mix per word)."""
-    out = np.empty(len(words), np.uint64)
-    _hash_pass(np.ascontiguousarray(words), out)
+def _row_hash(words: list[np.ndarray]) -> np.ndarray:
+    """[B] uint64 hash of each row of the blocks words [B, D_i] side by side (a
+    multiply-xorshift mix per word, the blocks in order: the hash of the joined rows)."""
+    out = np.full(len(words[0]), 0x9E3779B97F4A7C15, np.uint64)
+    for w in words:
+        _hash_pass(np.ascontiguousarray(w), out)
     return out
 
 
 @numba.njit(cache=True, parallel=True)
 def _hash_pass(words, out):
+    """out [B] (the hash state of each row) mixed with the words [B, D] of its row."""
     B, D = words.shape
     for b in numba.prange(B):
-        h = np.uint64(0x9E3779B97F4A7C15)
+        h = out[b]
         for d in range(D):
             h ^= words[b, d]
             h *= np.uint64(0xBF58476D1CE4E5B9)
@@ -352,7 +359,10 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     need[~need.any(1)] = True  # (never: idx holds the violating trajectories only)
     iterations = 0
     todo = everything
-    duals = None  # [B, every row]: the multipliers of the re-solved items' relaxations
+    # the multipliers of the items of todo in their last relaxation: (where [B] each
+    # item's row of them or -1, [len(todo), every row]). Every item of todo was solved in
+    # the pass before, so they are that pass's answers, gathered for these items only.
+    duals = None
     for _ in range(len(FAMILIES)):
         codes = need[todo] @ bits
         solved = []  # (items, their rows in the full pattern, multipliers or None)
@@ -360,8 +370,8 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
             items = todo[codes == code]
             fams = [f for i, f in enumerate(FAMILIES) if code >> i & 1]
             rows = family_rows(F, S, fams)
-            its, d = _solve_chunks(backend, build, items, fams, sol, st, resolved,
-                                   None if duals is None else duals[items[:, None], rows],
+            y0 = None if duals is None else duals[1][duals[0][items][:, None], rows]
+            its, d = _solve_chunks(backend, build, items, fams, sol, st, resolved, y0,
                                    want_duals=cfg.warm_duals and code != full)
             iterations = max(iterations, its)
             solved.append((items, rows, d))
@@ -384,14 +394,15 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
             # begins at the relaxation's active set instead of finding it row by row
             # (in a captured batch of the bundled scene's 720-row QPs, 78 of the ~80 rows
             # active at the optimum were acceleration rows)
-            if duals is None:
-                duals = np.zeros((B, len(family_rows(F, S, FAMILIES))))
-            again = np.zeros(B, bool)
-            again[todo] = True
+            where = np.full(B, -1, np.int64)
+            where[todo] = np.arange(len(todo))
+            warm = np.zeros((len(todo), len(family_rows(F, S, FAMILIES))))
             for items, rows, d in solved:
-                sel = again[items]
+                at = where[items]
+                sel = at >= 0
                 if d is not None and sel.any():
-                    duals[items[sel][:, None], rows] = d[sel]
+                    warm[at[sel][:, None], rows] = d.rows(sel)
+            duals = (where, warm)
     return sol, st, iterations, resolved
 
 
@@ -473,9 +484,9 @@ def _solve_chunks(backend, build, items, families, sol, st, resolved, initial_du
     """Solve the QPs of ``items`` with the rows of ``families`` into sol [B, F, 4] and
     st [B] (in place; the backends' re-solves added to ``resolved``), QP_CHUNK
     trajectories per backend call; returns (the largest iteration count, the row
-    multipliers [len(items), m] of the answers in OSQP's sign if ``want_duals`` and the
-    backend reports them (its ``extras["dual"]``), else None). ``initial_dual``
-    [len(items), m]: the QPs' dual warm start (0: none). Chunks keep the
+    multipliers [len(items), m] of the answers in OSQP's sign as a :class:`_ChunkRows` if
+    ``want_duals`` and the backend reports them (its ``extras["dual"]``), else None).
+    ``initial_dual`` [len(items), m]: the QPs' dual warm start (0: none). Chunks keep the
     batch's arrays (A's per-item values: ~32 KB per trajectory with the road-edge rows)
     small enough to be reused by the allocator instead of being mapped afresh per call:
     on the bundled scene at K = 32, peak memory 2.17 -> 1.70 GB. The optima do not
@@ -500,4 +511,22 @@ def _solve_chunks(backend, build, items, families, sol, st, resolved, initial_du
             duals.append(None if d is None else np.asarray(d).reshape(len(part), -1))
     if not want_duals or not duals or any(d is None for d in duals):
         return iterations, None
-    return iterations, duals[0] if len(duals) == 1 else np.concatenate(duals)
+    return iterations, _ChunkRows(duals)
+
+
+class _ChunkRows:
+    """The rows of consecutive chunks [n_c, m] as one [sum n_c, m] array, of which only
+    a few rows are ever read (the multipliers of the items that are solved again): a
+    selection gathers those from each chunk instead of joining every chunk first (at
+    K = 32 on the bundled scene ~70 MB per call, for a few hundred rows)."""
+
+    def __init__(self, chunks: list[np.ndarray]):
+        self.chunks = chunks
+
+    def rows(self, sel: np.ndarray) -> np.ndarray:
+        """[sel.sum(), m] the rows where the boolean sel [sum n_c] is set."""
+        out, start = [], 0
+        for c in self.chunks:
+            out.append(c[sel[start:start + len(c)]])
+            start += len(c)
+        return out[0] if len(out) == 1 else np.concatenate(out)

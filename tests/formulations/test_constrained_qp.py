@@ -264,11 +264,25 @@ def test_distinct_rows_groups_equal_rows_even_when_hashes_collide(monkeypatch):
     keys = base[rng.integers(0, 7, 40)]
     for collide in (False, True):
         if collide:  # every row gets the same hash: the byte sort must take over
-            monkeypatch.setattr(constrained_qp, "_row_hash", lambda w: np.zeros(len(w), np.uint64))
+            monkeypatch.setattr(constrained_qp, "_row_hash",
+                                lambda w: np.zeros(len(w[0]), np.uint64))
         rep, inverse = constrained_qp.distinct_rows(keys)
         np.testing.assert_array_equal(keys[rep[inverse]], keys)
         assert len(rep) == len(np.unique(keys, axis=0))
         assert all(rep[inverse[i]] <= i for i in range(len(keys)))  # the first of each group
+        # the keys as column blocks: the same groups, in the same order
+        blocks = constrained_qp.distinct_rows(keys[:, :1], keys[:, 1:4], keys[:, 4:])
+        np.testing.assert_array_equal(blocks[0], rep)
+        np.testing.assert_array_equal(blocks[1], inverse)
+
+
+def test_row_hash_of_column_blocks_is_the_hash_of_the_joined_rows():
+    from mps_opt.formulations.constrained_qp import _row_hash
+
+    words = np.random.default_rng(3).integers(0, 2**63, size=(50, 9), dtype=np.int64).view(np.uint64)
+    whole = _row_hash([words])
+    np.testing.assert_array_equal(_row_hash([words[:, :2], words[:, 2:3], words[:, 3:]]), whole)
+    assert len(np.unique(whole)) == 50
 
 
 def test_expand_rows_is_the_fancy_index():
