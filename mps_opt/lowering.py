@@ -88,8 +88,11 @@ def smoothing_energy(states: np.ndarray, anchors: np.ndarray, goals: np.ndarray,
     return np.einsum("...r,r->...", r * r, w)
 
 
+@functools.lru_cache(maxsize=32)
 def smoothing_qp_matrices(horizon: int, weights: SmoothingWeights) -> tuple[sp.csc_matrix, sp.csr_matrix, np.ndarray]:
-    """(P = 2 J'WJ [4F, 4F] CSC, J, w) for one trajectory."""
+    """(P = 2 J'WJ [4F, 4F] CSC, J, w) for one trajectory. Built once per horizon and
+    weights: every QP of a run shares these objects (a QuadraticProgram keeps a P that is
+    already float64 CSC), so they are never modified in place."""
     J, w = smoothing_jacobian(horizon, weights)
     P = sp.csc_matrix(2.0 * (J.T @ sp.diags(w) @ J))
     P.sort_indices()

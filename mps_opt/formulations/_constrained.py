@@ -175,8 +175,9 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
         lo.append(np.where(road_on, rhs, -1.0))
         up.append(np.full((B, F), np.inf))
     m = pattern.shape[0]
-    l = np.concatenate(lo, 1) if lo else np.zeros((B, 0))
-    u = np.concatenate(up, 1) if up else np.zeros((B, 0))
+    join = lambda parts: (parts[0] if len(parts) == 1 else np.concatenate(parts, 1)  # noqa: E731
+                          ) if parts else np.zeros((B, 0))  # one family (most calls): no copy
+    l, u = join(lo), join(up)
     x0 = None
     if initial is not None:
         x0 = np.array(initial, float)

@@ -349,19 +349,13 @@ def _components(N: int, pairs, road) -> tuple[list[np.ndarray], np.ndarray]:
     return [np.flatnonzero(label == c) for c in range(len(ids))], label
 
 
-@functools.lru_cache(maxsize=8)
-def _smoothing_matrices(F: int, weights: SmoothingWeights):
-    """smoothing_qp_matrices, once per horizon and weights (built for every QP before)."""
-    return smoothing_qp_matrices(F, weights)
-
-
 @functools.lru_cache(maxsize=256)
 def _joint_hessian(F: int, weights: SmoothingWeights, na: int, ns: int, slack_weight: float):
     """The QP Hessian of na agents and ns slacks (block diagonal: the smoothing Hessian
     P1 [4F, 4F] of each agent, then ``slack_weight`` on each slack), cached by shape. Its
     CSC arrays are written directly (P1's repeated with shifted row indices): scipy's
     kron / block_diag cost more than many of the solves."""
-    P1 = _smoothing_matrices(F, weights)[0]
+    P1 = smoothing_qp_matrices(F, weights)[0]
     nv, k = P1.shape[0], P1.nnz
     shift = np.arange(na)[:, None]
     data = np.concatenate([np.tile(P1.data, na), np.full(ns, float(slack_weight))])
@@ -379,7 +373,7 @@ def smoothing_linear_terms(scene: CandidateScene, weights: SmoothingWeights) -> 
     """[N, 4F] linear term q of each agent's smoothing energy (local positions): it
     depends on the candidate only, so it is computed once, not per QP."""
     F = scene.anchors.shape[1]
-    _, J, w = _smoothing_matrices(F, weights)
+    _, J, w = smoothing_qp_matrices(F, weights)
     b = smoothing_rhs(scene.anchors, scene.goals, scene.current, weights.dt)
     return smoothing_q(J, w, b)
 
@@ -631,7 +625,7 @@ def _smoothing_gradient(X, scene, q_smooth, weights) -> np.ndarray:
     """[N, 4F] gradient ``P1 z + q`` of each agent's smoothing energy at X (z: X with
     positions local to the current ones, the QP variables' layout)."""
     F = X.shape[1]
-    P1 = _smoothing_matrices(F, weights)[0]
+    P1 = smoothing_qp_matrices(F, weights)[0]
     z = X.copy()
     z[..., :2] -= scene.current[:, None, :2]
     return (P1 @ z.reshape(len(z), -1).T).T + q_smooth
@@ -680,7 +674,7 @@ def _smoothing_cholesky(F: int, weights: SmoothingWeights) -> np.ndarray:
     those threads made scp's K = 16 run 2x slower."""
     import scipy.linalg
 
-    P1 = _smoothing_matrices(F, weights)[0].tocoo()
+    P1 = smoothing_qp_matrices(F, weights)[0].tocoo()
     bw = int(np.abs(P1.row - P1.col).max())
     band = np.zeros((bw + 1, P1.shape[0]))
     upper = P1.col >= P1.row
