@@ -109,11 +109,25 @@ def _shared_ax(Ax0, H, k, wrow, wsign, lam, Ax):
     m = len(Ax)
     for i in range(m):
         Ax[i] = Ax0[i]
-    for w in range(k):
+    # four rows of H per sweep of Ax (a quarter of the loads and stores of Ax), each
+    # element's subtractions in the same order as one row at a time: the same bits
+    w = 0
+    while w + 4 <= k:
+        c0, c1 = wsign[w] * lam[w], wsign[w + 1] * lam[w + 1]
+        c2, c3 = wsign[w + 2] * lam[w + 2], wsign[w + 3] * lam[w + 3]
+        r0, r1, r2, r3 = H[wrow[w]], H[wrow[w + 1]], H[wrow[w + 2]], H[wrow[w + 3]]
+        for i in range(m):
+            acc = Ax[i] - c0 * r0[i]
+            acc -= c1 * r1[i]
+            acc -= c2 * r2[i]
+            Ax[i] = acc - c3 * r3[i]
+        w += 4
+    while w < k:
         coef = wsign[w] * lam[w]
         row = H[wrow[w]]
         for i in range(m):
             Ax[i] -= coef * row[i]
+        w += 1
 
 
 @numba.njit(cache=True, inline="always")
@@ -154,9 +168,10 @@ def _column(shared, H, C, indptr, cols, a, k, wrow, wsign, prow, psign, cgp, gcp
     g_p C g_p. With a shared H its entries are H's; else from C g_p (cgp [n]), formed once
     (C's rows are contiguous; a pair per w would gather nnz(g)^2 scattered entries of C)."""
     if shared:
+        hp = H[prow]  # H is symmetric to the bit (0.5 (H + H')): its row p, contiguous
         for w in range(k):
-            gcp[w] = wsign[w] * psign * H[wrow[w], prow]
-        return H[prow, prow]
+            gcp[w] = wsign[w] * psign * hp[wrow[w]]
+        return hp[prow]
     for i in range(len(cgp)):
         cgp[i] = 0.0
     for e in range(indptr[prow], indptr[prow + 1]):

@@ -232,6 +232,28 @@ def test_a_relaxation_proven_infeasible_is_not_solved_again(real_case):
     assert rows.count(everything) == 1 and counts["infeasible"] == fallbacks == n
 
 
+def test_shared_ax_sweeps_give_the_bits_of_one_row_at_a_time():
+    # A x from H's rows is formed several rows per sweep; each element's subtractions
+    # keep the order of one row at a time, so every set size gives the same bits
+    from mps_opt.solvers._active_set_kernel import _shared_ax
+
+    rng = np.random.default_rng(5)
+    m = 37
+    H = rng.normal(size=(m, m))
+    H = 0.5 * (H + H.T)
+    Ax0 = rng.normal(size=m)
+    for k in range(14):
+        wrow = rng.choice(m, size=max(k, 1), replace=False).astype(np.int64)
+        wsign = rng.choice([-1.0, 1.0], size=len(wrow))
+        lam = rng.exponential(size=len(wrow))
+        want = Ax0.copy()
+        for w in range(k):
+            want -= (wsign[w] * lam[w]) * H[wrow[w]]
+        got = np.empty(m)
+        _shared_ax(Ax0, H, k, wrow, wsign, lam, got)
+        np.testing.assert_array_equal(got, want)
+
+
 def test_unsigned_sparse_indices_change_no_bit(real_case, monkeypatch):
     # the kernel gets A's row pointers and column indices as uint64 (numba then indexes
     # without the negative-index wraparound); with int64 ones it gives the same bits
