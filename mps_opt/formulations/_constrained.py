@@ -175,8 +175,12 @@ def constrained_smoothing_qp(anchors: np.ndarray, goals: np.ndarray, current: np
         lo.append(np.where(road_on, rhs, -1.0))
         up.append(np.full((B, F), np.inf))
     m = pattern.shape[0]
-    join = lambda parts: (parts[0] if len(parts) == 1 else np.concatenate(parts, 1)  # noqa: E731
-                          ) if parts else np.zeros((B, 0))  # one family (most calls): no copy
+
+    def join(parts):  # one family (most calls): its block as it is, no copy
+        if not parts:
+            return np.zeros((B, 0))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, 1)
+
     l, u = join(lo), join(up)
     x0 = None
     if initial is not None:

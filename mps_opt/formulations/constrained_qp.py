@@ -359,10 +359,10 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
     need[~need.any(1)] = True  # (never: idx holds the violating trajectories only)
     iterations = 0
     todo = everything
-    # the multipliers of the items of todo in their last relaxation: (where [B] each
-    # item's row of them or -1, [len(todo), every row]). Every item of todo was solved in
-    # the pass before, so they are that pass's answers, gathered for these items only.
-    duals = None
+    # the multipliers of the items of todo in their last relaxation, warm [len(todo),
+    # every row] (None: none yet), item b's in row where[b]. Every item of todo was solved
+    # in the pass before, so they are that pass's answers, gathered for these items only.
+    where = warm = None
     for _ in range(len(FAMILIES)):
         codes = need[todo] @ bits
         solved = []  # (items, their rows in the full pattern, multipliers or None)
@@ -370,7 +370,7 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
             items = todo[codes == code]
             fams = [f for i, f in enumerate(FAMILIES) if code >> i & 1]
             rows = family_rows(F, S, fams)
-            y0 = None if duals is None else duals[1][duals[0][items][:, None], rows]
+            y0 = None if warm is None else warm[where[items][:, None], rows]
             its, d = _solve_chunks(backend, build, items, fams, sol, st, resolved, y0,
                                    want_duals=cfg.warm_duals and code != full)
             iterations = max(iterations, its)
@@ -402,7 +402,6 @@ def _solve_screened(cfg: ConstrainedQPConfig, backend, build, v, idx, current, s
                 sel = at >= 0
                 if d is not None and sel.any():
                     warm[at[sel][:, None], rows] = d.rows(sel)
-            duals = (where, warm)
     return sol, st, iterations, resolved
 
 
