@@ -8,7 +8,7 @@
 # Gauss-Newton (same optimum, different cost), constrained_qp (hard speed, acceleration
 # and road-edge limits; the compiled active set) and the joint formulations scp and nlp.
 # scp / nlp with the other proposal models and constrained_qp's other QP backends are in
-# ablation_extra.yaml (the small scenes).
+# ablation_extra.yaml (the same 13 scenes).
 # Cost (sums of per-scene wall times; RESULTS.md): scp 78 min and nlp 169 min on a 2-core
 # Intel Xeon VM under load; scp 92 (67 since it skips settled components), nlp 89 and
 # constrained_qp 5.4 min on a 2-core AMD EPYC VM (two workers, reruns side by side); the

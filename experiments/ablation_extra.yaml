@@ -1,25 +1,23 @@
-# The rest of the ablation, on the six smallest real scenes (GPUDrive JSON, 9-16 sim
-# agents), with their own baselines: constrained_qp by two QP backends that reach the
-# same optima (the compiled active set and Clarabel) and with noisy constant-velocity
-# proposals, and the joint formulations with those proposals.
+# The rest of the ablation, on the same 13 real scenes as ablation.yaml, with their own
+# baselines: constrained_qp by two QP backends that reach the same optima (the compiled
+# active set and Clarabel) and with noisy constant-velocity proposals, and the joint
+# formulations with those proposals. The cells named as in ablation.yaml are the same
+# experiments (tests/experiments/test_grid.py checks it) and give the same rows.
 #
 #   mps-opt sweep experiments/ablation_extra.yaml --out runs/ablation_extra
 #
-# constrained_qp with Clarabel costs minutes per scene even here (RESULTS.md Table 2), so
-# that cell stays off the 13-scene grid (batched_ipm, 4x Clarabel's time here, is left
-# out; tests/solvers checks its agreement); with noisy constant-velocity
-# proposals nearly every trajectory is distinct and breaks a limit, so even the active set
-# takes about 2 minutes per small scene. OSQP reaches the same optimum about 6x slower than
+# Cost: constrained_qp with Clarabel and nlp are the slow cells (RESULTS.md Table 2 gives
+# each cell's seconds per scene). batched_ipm, 4x Clarabel's time on the small scenes, is
+# left out (tests/solvers checks its agreement); with noisy constant-velocity proposals
+# nearly every trajectory is distinct and breaks a limit, so the active set costs more
+# than with lane-graph proposals. OSQP reaches the same optimum about 6x slower than
 # Clarabel (`mps-opt bench solvers`) and is left out. Same settings as ablation.yaml:
 # 32 rollouts x 80 steps, J = 60, horizon 80, replanning every 10 steps.
+# To fit a small machine, pass a subset: --scenarios FILE ... and/or --cells NAME ...
 name: ablation_extra
 scenarios:
-  - ${shared}/data/womd/json/gpudrive_tfrecord-00000-of-00150_2a173b334be3d32c.json
-  - ${shared}/data/womd/json/gpudrive_tfrecord-00000-of-01000_222.json
-  - ${shared}/data/womd/json/gpudrive_tfrecord-00001-of-01000_307.json
-  - ${shared}/data/womd/json/gpudrive_tfrecord-00002-of-01000_407.json
-  - ${shared}/data/womd/json/gpudrive_tfrecord-00031-of-01000_45.json
-  - ${shared}/data/womd/json/gpudrive_tfrecord-ab2a72c63f8fd589.json
+  - ${shared}/data/womd/tfrecord
+  - ${shared}/data/womd/json
 metrics_config: "2024"
 base:
   sim:
