@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -312,6 +314,14 @@ def test_compiled_ray_pairs_equal_the_array_form():
     np.testing.assert_array_equal(cos, a_cos)
 
 
+# The compiled pass raises to a non-integer power by the C library's pow, as Python's
+# math.pow does. numpy's ``**`` on arrays is another implementation on CPUs with AVX-512
+# (its SIMD pow), which differs from it in the last bit for some inputs (0.18% of this
+# test's values on an AVX-512 VM, at most 7.5e-14 m); so the reference uses math.pow,
+# and the test compares the integrations bit for bit on any CPU.
+_libm_pow = np.vectorize(math.pow, otypes=[np.float64])
+
+
 def _integrate_idm_arrays(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
     """The array form of idm._integrate_idm (its code before the compiled pass)."""
     E, P = v0.shape
@@ -331,7 +341,7 @@ def _integrate_idm_arrays(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lea
             r *= r
             r *= r
         else:
-            r = r ** delta
+            r = _libm_pow(r, delta)
         free = np.maximum(a_max * (1.0 - r), -b)
         inter = s_star / np.maximum(gap, 0.1)
         inter *= inter
