@@ -323,7 +323,8 @@ _libm_pow = np.vectorize(math.pow, otypes=[np.float64])
 
 
 def _integrate_idm_arrays(v_init, v0, T, a_max, b, s0, delta, b_max, gap0, v_lead, dt):
-    """The array form of idm._integrate_idm (its code before the compiled pass)."""
+    """The array form of idm._integrate_idm (its code before the compiled pass, with
+    the C library's pow for non-integer exponents, as above)."""
     E, P = v0.shape
     F = gap0.shape[1]
     out = np.empty((E, P, F))
