@@ -10,7 +10,7 @@ as a user's run does. ``--old-tree DIR``: an unpacked ``git archive COMMIT`` of 
 commit; its default two_step run (``python -m mps_opt simulate``, run in DIR so that
 its package is the one imported) is timed after every round. Rounds alternate the
 entries. Prints, per round, wall seconds, the ratio to the round's first entry and the
-largest resident memory of the process and its children (MB), then the ratios' ranges.
+peak resident memory of the process or its largest worker (MiB), then the ratios' ranges.
 A benchmark, not a test: the numbers move with the machine's load.
 """
 
@@ -28,19 +28,23 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def timed(cmd: list[str], cwd: Path) -> tuple[float, float, int]:
-    """(wall s, largest resident memory in MB, exit code) of one process."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err = proc.stderr.read().decode(errors="replace")
-    if proc.returncode:
-        print(f"{' '.join(cmd)} (in {cwd}) failed ({proc.returncode}):\n{err[-2000:]}",
-              file=sys.stderr)
-    # ru_maxrss is in KiB on Linux; wait4's usage covers the process and its waited
-    # children (forked candidate workers)
-    return wall, usage.ru_maxrss / 1024.0, proc.returncode
+    """(wall s, peak resident memory in MiB, exit code) of one process. The peak is the
+    largest of the process's and its waited children's (the forked candidate workers),
+    not their sum: ``os.wait4``'s ``ru_maxrss`` (KiB on Linux)."""
+    # stderr goes to a file, not a pipe: a pipe that nobody reads while waiting would
+    # block a process that writes more than its buffer
+    with tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        # reaped here, so Popen must not wait for it again
+        proc.returncode = rc = os.waitstatus_to_exitcode(status)
+        if rc:
+            err.seek(0)
+            tail = err.read().decode(errors="replace")[-2000:]
+            print(f"{' '.join(cmd)} (in {cwd}) failed ({rc}):\n{tail}", file=sys.stderr)
+    return wall, usage.ru_maxrss / 1024.0, rc
 
 
 def main(argv=None) -> int:
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
                 ratio = wall / base
                 rows.setdefault(name, []).append((wall, ratio))
                 print(f"round {r}  {name:28s} {wall:8.2f} s  x {entries[0]} {ratio:6.2f}  "
-                      f"{mem:7.0f} MB" + ("" if rc == 0 else f"  FAILED rc={rc}"), flush=True)
+                      f"{mem:7.0f} MiB" + ("" if rc == 0 else f"  FAILED rc={rc}"), flush=True)
     print(f"\nranges over {args.rounds} rounds (x the round's {entries[0]}):")
     for name, v in rows.items():
         w, x = [a for a, _ in v], [b for _, b in v]
